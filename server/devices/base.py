@@ -1,0 +1,69 @@
+"""The contract between the daemon and each device adapter.
+
+An adapter (``server/devices/ndi.py``, ``iiwa.py``, ``clicker.py``) wraps one driver from
+``devices/`` for the daemon: it starts the driver (and, in simulated mode, the device simulator
+wired to the :class:`~server.simworld.SimWorld`), writes what the device measures into the frame
+graph, publishes topic samples, and reports its health for the ``status`` topic.
+
+Adapters never block the event loop and never raise out of ``start``/``stop`` for a device
+fault: a fault is a state on ``status()``, and recovery is the adapter's own job.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from server.frames import FrameGraph
+    from server.simworld import SimWorld
+
+Publish = Callable[[str, dict[str, Any]], None]
+"""``publish(topic, data)``: ``data`` is validated against the topic's model in ``protocol.topics``."""
+
+
+@dataclass
+class DeviceStatus:
+    """One device's health, as the ``status`` topic shows it."""
+
+    state: str  # e.g. "starting", "tracking", "resyncing", "fault", "stopped", "commanding_active"
+    ok: bool = True
+    rate_hz: float = 0.0  # measured rate of the device's main stream
+    detail: str = ""  # a sentence a lab user understands ("no reply for 1.0 s; re-synchronising")
+    counters: dict[str, int] = field(default_factory=dict)  # dropped datagrams, resyncs, ...
+
+
+@dataclass
+class DeviceContext:
+    """What the daemon lends an adapter."""
+
+    frames: FrameGraph
+    publish: Publish
+    world: SimWorld | None  # the simulated world, or None when no device is simulated
+    log: logging.Logger
+    data_dir: str
+    clock: Callable[[], float] = time.monotonic
+    on_event: Callable[[str, dict[str, Any]], None] | None = None
+    """Cross-pipeline events (e.g. clicker ``select_target`` -> navigation). None = not wired."""
+
+
+class DeviceService(abc.ABC):
+    """One device in the daemon. ``name`` is the key under ``[devices]`` in the config."""
+
+    name: str = "device"
+
+    @abc.abstractmethod
+    async def start(self, ctx: DeviceContext) -> None:
+        """Start the driver (and its simulator in simulated mode). Return once it runs."""
+
+    @abc.abstractmethod
+    async def stop(self) -> None:
+        """Stop cleanly (NDI: TSTOP; iiwa: stop the follower, end the session). Idempotent."""
+
+    @abc.abstractmethod
+    def status(self) -> DeviceStatus:
+        """Current health. Cheap: called about once a second."""
