@@ -1,0 +1,163 @@
+"""Byte streams the driver runs over: a serial port (pyserial; also a pty) and TCP (Vega).
+
+Backend exceptions are mapped here, once: a read that times out raises ``TimeoutError``; a port
+that fails or closes raises :class:`NdiTransportError`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import termios
+from typing import Protocol
+
+import serial
+
+from devices.ndi.errors import NdiRemoteError
+
+
+class NdiTransportError(NdiRemoteError):
+    """The port or socket failed, or the other end closed it."""
+
+
+class ByteStream(Protocol):
+    supports_break: bool
+
+    async def read(self, max_bytes: int, timeout: float | None = None) -> bytes: ...
+
+    async def write(self, data: bytes) -> None: ...
+
+    async def send_break(self) -> None: ...
+
+    async def flush_input(self) -> None: ...
+
+    async def set_baud(self, baud: int) -> None: ...
+
+    async def aclose(self) -> None: ...
+
+
+def _wake(fut: asyncio.Future[None]) -> None:
+    if not fut.done():
+        fut.set_result(None)
+
+
+class SerialStream:
+    """A serial port (or the slave side of a pty), non-blocking, read through the event loop."""
+
+    supports_break = True
+
+    def __init__(self, port: str, baud: int = 9600, rtscts: bool = False) -> None:
+        try:
+            self._ser = serial.Serial(
+                port=port, baudrate=baud, timeout=0, rtscts=rtscts, exclusive=True
+            )
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise NdiTransportError(f"cannot open {port}: {e}") from e
+        self.port = port
+        self._fd = self._ser.fileno()
+
+    def __repr__(self) -> str:
+        return f"<SerialStream {self.port} {self._ser.baudrate}>"
+
+    async def read(self, max_bytes: int, timeout: float | None = None) -> bytes:
+        loop = asyncio.get_running_loop()
+        while True:
+            try:
+                data = os.read(self._fd, max_bytes)
+            except BlockingIOError:
+                data = None
+            except OSError as e:
+                raise NdiTransportError(f"{self.port}: read failed: {e}") from e
+            if data:  # b"" is "nothing yet" on a tty with VMIN = VTIME = 0, not EOF
+                return data
+            fut: asyncio.Future[None] = loop.create_future()
+            loop.add_reader(self._fd, _wake, fut)
+            try:
+                await asyncio.wait_for(fut, timeout)
+            finally:
+                loop.remove_reader(self._fd)
+
+    async def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self._fd, view)
+            except BlockingIOError:
+                await asyncio.sleep(0.001)
+                continue
+            except OSError as e:
+                raise NdiTransportError(f"{self.port}: write failed: {e}") from e
+            view = view[n:]
+
+    async def flush_input(self) -> None:
+        termios.tcflush(self._fd, termios.TCIFLUSH)
+
+    async def send_break(self) -> None:
+        """Host at 9600 8N1, flush both ways, then a break (spec §2.1)."""
+        await self.set_baud(9600)
+        termios.tcflush(self._fd, termios.TCIOFLUSH)
+        await asyncio.get_running_loop().run_in_executor(None, termios.tcsendbreak, self._fd, 0)
+
+    async def set_baud(self, baud: int) -> None:
+        try:
+            self._ser.baudrate = baud
+        except (serial.SerialException, ValueError, OSError) as e:
+            raise NdiTransportError(f"{self.port}: cannot set {baud} baud: {e}") from e
+
+    async def aclose(self) -> None:
+        with contextlib.suppress(Exception):
+            self._ser.close()
+
+
+class TcpStream:
+    """TCP to a Vega (default port 8765). No break: a re-sync reconnects."""
+
+    supports_break = False
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self._r = reader
+        self._w = writer
+
+    @classmethod
+    async def connect(cls, host: str, port: int = 8765, timeout: float = 5.0) -> TcpStream:
+        try:
+            r, w = await asyncio.wait_for(asyncio.open_connection(host, port), timeout)
+        except (OSError, TimeoutError) as e:
+            raise NdiTransportError(f"cannot connect to {host}:{port}: {e}") from e
+        sock = w.get_extra_info("socket")
+        if sock is not None:
+            import socket
+
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return cls(r, w)
+
+    async def read(self, max_bytes: int, timeout: float | None = None) -> bytes:
+        try:
+            data = await asyncio.wait_for(self._r.read(max_bytes), timeout)
+        except OSError as e:
+            raise NdiTransportError(f"TCP read failed: {e}") from e
+        if not data:
+            raise NdiTransportError("the tracker closed the TCP connection")
+        return data
+
+    async def write(self, data: bytes) -> None:
+        try:
+            self._w.write(data)
+            await self._w.drain()
+        except OSError as e:
+            raise NdiTransportError(f"TCP write failed: {e}") from e
+
+    async def flush_input(self) -> None:
+        return None
+
+    async def send_break(self) -> None:
+        return None
+
+    async def set_baud(self, baud: int) -> None:
+        return None
+
+    async def aclose(self) -> None:
+        self._w.close()
+        with contextlib.suppress(Exception):
+            await self._w.wait_closed()
