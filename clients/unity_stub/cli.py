@@ -1,0 +1,186 @@
+"""``rams-stub``: the stub client's command line.
+
+    rams-stub status                       one status sample, readable
+    rams-stub watch TOPIC [--frame W:MRI]  print samples as JSON lines
+    rams-stub hmd --scenario reach-in      stream a scripted operator at 60 Hz
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from clients.unity_stub.client import StubClient, StubError
+from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS, scenario
+from clients.unity_stub.unity import Vec3, quat_conj, rotate
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="rams-stub", description="A ramsd client that behaves like the HoloLens app.")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=7300)
+    p.add_argument("--token", default=None, help="the daemon's server.token, if it has one")
+    p.add_argument("--encoding", choices=["json", "msgpack"], default="json")
+    p.add_argument("--name", default="rams-stub")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    sub.add_parser("status", help="print the daemon's status once")
+    w = sub.add_parser("watch", help="print a topic's samples as JSON lines")
+    w.add_argument("topic")
+    w.add_argument("--rate", type=float, default=None, help="max rate, Hz")
+    w.add_argument("--frame", action="append", default=[], metavar="TARGET:SOURCE", help="for the frames topic (repeatable)")
+    w.add_argument("--count", type=int, default=0, help="stop after N samples (0 = never)")
+    h = sub.add_parser("hmd", help="stream a scripted operator's head and hands")
+    h.add_argument("--scenario", choices=sorted(SCENARIOS), default="reach-in")
+    h.add_argument("--rate", type=float, default=60.0)
+    h.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
+    h.add_argument("--force-lease", action="store_true", help="take the control lease from another operator")
+    return p
+
+
+def _client(args: argparse.Namespace, role: str) -> StubClient:
+    return StubClient(args.host, args.port, name=args.name, role=role, token=args.token, encoding=args.encoding)
+
+
+def format_status(s: dict[str, Any]) -> str:
+    lines = [
+        f"ramsd {s['server_version']} (protocol {s['protocol_version']}), up {s['uptime_s']:.0f} s, "
+        f"{'simulated' if s['simulated'] else 'real hardware'}",
+        "devices:",
+    ]
+    for d in s.get("devices", []):
+        flag = "ok " if d["ok"] else "ERR"
+        sim = " (sim)" if d.get("simulated") else ""
+        lines.append(f"  {flag} {d['name']:<8}{sim:<6} {d['state']:<18} {d.get('rate_hz', 0):6.1f} Hz  {d.get('detail', '')}")
+    if not s.get("devices"):
+        lines.append("  (none)")
+    lines.append("clients:")
+    for c in s.get("clients", []):
+        lease = " [lease]" if c["lease"] else ""
+        lines.append(f"  {c['client']} {c['role']}{lease} {c['address']} topics={','.join(c.get('topics', []))}")
+    return "\n".join(lines)
+
+
+async def cmd_status(args: argparse.Namespace) -> int:
+    async with _client(args, "viewer") as c:
+        sub = await c.subscribe("status")
+        print(format_status(await sub.next(timeout=5.0)))
+    return 0
+
+
+async def cmd_watch(args: argparse.Namespace) -> int:
+    params: dict[str, Any] = {}
+    if args.rate:
+        params["rate_hz"] = args.rate
+    if args.frame:
+        params["frames"] = [dict(zip(("target", "source"), f.split(":", 1), strict=True)) for f in args.frame]
+    c = _client(args, "viewer")
+    await c.connect()
+    try:
+        sub = await c.subscribe(args.topic, **params)
+        n = 0
+        async for msg in sub:
+            print(json.dumps(msg), flush=True)
+            n += 1
+            if args.count and n >= args.count:
+                break
+    finally:
+        await c.close()
+    return 0
+
+
+def _mat_apply(edge: dict[str, Any], p: Vec3) -> Vec3:
+    pose = edge["pose"]
+    r = rotate(tuple(pose["orientation"]), p)  # type: ignore[arg-type]
+    t = pose["position"]
+    return (r[0] + t[0], r[1] + t[1], r[2] + t[2])
+
+
+def patient_in_w(sim: dict[str, Any]) -> Vec3 | None:
+    """The patient's head (MRI origin) in W, from the daemon's simulated ground truth."""
+    edges = {(e["parent"], e["child"]): e for e in sim.get("edges", [])}
+    try:
+        n_w = edges[("N", "W")]
+        p_n = _mat_apply(edges[("N", "O_head")], _mat_apply(edges[("O_head", "MRI")], (0.0, 0.0, 0.0)))
+    except KeyError:
+        return None
+    q = tuple(n_w["pose"]["orientation"])
+    t = n_w["pose"]["position"]
+    d = (p_n[0] - t[0], p_n[1] - t[1], p_n[2] - t[2])
+    return rotate(quat_conj(q), d)  # type: ignore[arg-type]
+
+
+async def cmd_hmd(args: argparse.Namespace) -> int:
+    c = _client(args, "operator")
+    welcome = await c.connect()
+    try:
+        if not welcome.get("lease"):
+            try:
+                await c.request({"type": "take_lease", "force": bool(args.force_lease)})
+            except StubError as e:
+                print(f"rams-stub: {e.message}", file=sys.stderr)
+                return 1
+        target = DEFAULT_PATIENT_IN_W
+        if "sim" in welcome.get("topics", []):
+            sim = await c.subscribe("sim")
+            found = patient_in_w(await sim.next(timeout=5.0))
+            await sim.close()
+            if found is not None:
+                target = found
+        print(
+            f"streaming scenario {args.scenario!r} at {args.rate:g} Hz "
+            f"(patient at {tuple(round(v, 2) for v in target)} in W); Ctrl-C to stop",
+            file=sys.stderr,
+        )
+        period = 1.0 / args.rate
+        t_start = time.monotonic()
+        sent = 0
+        for msg in scenario(args.scenario, args.rate, args.duration, t0=time.time(), patient_in_w=target):
+            if not c.connected:
+                await c.wait_connected(timeout=30.0)
+            with contextlib.suppress(ConnectionError):
+                await c.send(msg)
+            sent += 1
+            delay = t_start + sent * period - time.monotonic()
+            await asyncio.sleep(max(0.0, delay))
+        print(f"sent {sent} poses", file=sys.stderr)
+    finally:
+        await c.close()
+    return 0
+
+
+COMMANDS = {"status": cmd_status, "watch": cmd_watch, "hmd": cmd_hmd}
+
+
+async def _run(args: argparse.Namespace) -> int:
+    task = asyncio.ensure_future(COMMANDS[args.cmd](args))
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, task.cancel)
+    try:
+        return await task
+    except asyncio.CancelledError:
+        return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return asyncio.run(_run(args))
+    except StubError as e:
+        print(f"rams-stub: the daemon refused: {e}", file=sys.stderr)
+        return 1
+    except (OSError, TimeoutError) as e:
+        print(f"rams-stub: cannot reach ramsd at {args.host}:{args.port}: {e or 'timeout'}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

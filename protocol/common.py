@@ -1,0 +1,105 @@
+"""Shared wire types: poses, hand joints, names.
+
+Conventions (also in the JSON Schema): positions in metres; quaternions ``[x, y, z, w]``,
+right-handed frames; ``stamp`` in seconds on the sender's clock (the daemon's samples use Unix
+time). Unity's left-handed, Y-up data is converted by the client before it is sent.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import StrEnum
+from typing import Annotated, Literal, get_args
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+QUAT_NORMALISE_TOL = 1e-3
+"""Inputs whose quaternion norm is within this of 1 are normalised; others are rejected."""
+
+
+class WireModel(BaseModel):
+    """Base of every wire model: unknown optional fields are ignored; no NaN or infinity."""
+
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False, frozen=True)
+
+
+Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z][A-Za-z0-9_.\-]*$")]
+FrameName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z][A-Za-z0-9_]*$")]
+Stamp = Annotated[float, Field(ge=0.0, description="seconds on the sender's clock")]
+Vec3 = tuple[float, float, float]
+
+
+def _unit_quaternion(q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    n = math.sqrt(sum(v * v for v in q))
+    if abs(n - 1.0) > QUAT_NORMALISE_TOL:
+        raise ValueError(
+            f"quaternion norm {n:.6g} is not 1 within {QUAT_NORMALISE_TOL} "
+            "(order is [x, y, z, w])"
+        )
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+Quaternion = Annotated[
+    tuple[float, float, float, float],
+    AfterValidator(_unit_quaternion),
+    Field(description="unit quaternion [x, y, z, w]; normalised on receipt if within 1e-3"),
+]
+
+
+class Pose(WireModel):
+    """A rigid pose of ``child`` (optional) expressed in ``frame``."""
+
+    position: Vec3 = Field(description="metres")
+    orientation: Quaternion
+    frame: FrameName = Field(description="the frame the pose is expressed in")
+    stamp: Stamp = 0.0
+
+
+class Handedness(StrEnum):
+    left = "left"
+    right = "right"
+
+
+HandJointName = Literal[
+    "palm",
+    "wrist",
+    "thumb_metacarpal",
+    "thumb_proximal",
+    "thumb_distal",
+    "thumb_tip",
+    "index_metacarpal",
+    "index_proximal",
+    "index_intermediate",
+    "index_distal",
+    "index_tip",
+    "middle_metacarpal",
+    "middle_proximal",
+    "middle_intermediate",
+    "middle_distal",
+    "middle_tip",
+    "ring_metacarpal",
+    "ring_proximal",
+    "ring_intermediate",
+    "ring_distal",
+    "ring_tip",
+    "little_metacarpal",
+    "little_proximal",
+    "little_intermediate",
+    "little_distal",
+    "little_tip",
+]
+"""The 26 OpenXR hand joints (XR_EXT_hand_tracking order: PALM = 0, WRIST = 1), lower-case."""
+
+HAND_JOINTS: tuple[str, ...] = get_args(HandJointName)
+
+
+class HandJoint(WireModel):
+    position: Vec3 = Field(description="metres, in the message's frame")
+    orientation: Quaternion
+    radius: float = Field(default=0.01, ge=0.0, le=0.2, description="joint to skin, metres")
+
+
+class Hand(WireModel):
+    """One tracked hand: joints keyed by OpenXR joint name (all 26, or those tracked)."""
+
+    joints: dict[HandJointName, HandJoint] = Field(max_length=len(HAND_JOINTS))

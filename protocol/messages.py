@@ -1,0 +1,206 @@
+"""Protocol v1 messages: a discriminated union on ``type``, one per direction.
+
+Requests carry ``id`` (chosen by the client, echoed as ``reply_to``). State-changing requests
+(``take_lease``, ``release_lease``, ``hmd_pose``) need the operator role; viewers get
+``forbidden``.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from typing import Annotated, Literal
+
+from pydantic import Field, TypeAdapter
+
+from protocol.common import FrameName, Hand, Pose, Stamp, WireModel
+from protocol.errors import ErrorCode
+from protocol.topics import (
+    ClickerMessage,
+    FramesMessage,
+    FrameSample,
+    HmdMessage,
+    RobotStateMessage,
+    SimMessage,
+    StatusMessage,
+    TopicName,
+    TrackingMessage,
+)
+
+
+class Encoding(StrEnum):
+    json = "json"
+    msgpack = "msgpack"
+
+
+class Role(StrEnum):
+    operator = "operator"
+    viewer = "viewer"
+
+
+RequestId = Annotated[int, Field(ge=0, le=2**53)]
+
+
+# -- handshake (always JSON) ---------------------------------------------------------------------
+class Hello(WireModel):
+    type: Literal["hello"] = "hello"
+    version: str = Field(max_length=16, description="'MAJOR.MINOR' the client speaks")
+    encodings: list[Encoding] = Field(
+        min_length=1, max_length=4, description="in order of preference"
+    )
+    client: str = Field(min_length=1, max_length=128)
+    role: Role = Role.viewer
+    token: str | None = Field(default=None, max_length=256)
+
+
+class Welcome(WireModel):
+    type: Literal["welcome"] = "welcome"
+    version: str
+    encoding: Encoding
+    session_id: str
+    server_version: str
+    server_name: str = "ramsd"
+    role: Role
+    lease: bool = Field(description="whether this client holds the control lease")
+    capabilities: list[str] = Field(default_factory=list)
+    topics: list[str] = Field(default_factory=list)
+
+
+# -- client -> server ----------------------------------------------------------------------------
+class FrameQuery(WireModel):
+    target: FrameName
+    source: FrameName
+
+
+class Subscribe(WireModel):
+    type: Literal["subscribe"] = "subscribe"
+    id: RequestId
+    topic: TopicName
+    rate_hz: float | None = Field(default=None, gt=0.0, le=1000.0, description="max rate")
+    frames: list[FrameQuery] | None = Field(
+        default=None, max_length=64, description="for the frames topic: transforms to stream"
+    )
+
+
+class Unsubscribe(WireModel):
+    type: Literal["unsubscribe"] = "unsubscribe"
+    id: RequestId
+    topic: TopicName
+
+
+class Ping(WireModel):
+    type: Literal["ping"] = "ping"
+    id: RequestId
+
+
+class TakeLease(WireModel):
+    type: Literal["take_lease"] = "take_lease"
+    id: RequestId
+    force: bool = Field(default=False, description="take it from the holder (logged)")
+
+
+class ReleaseLease(WireModel):
+    type: Literal["release_lease"] = "release_lease"
+    id: RequestId
+
+
+class GetFrame(WireModel):
+    type: Literal["get_frame"] = "get_frame"
+    id: RequestId
+    target: FrameName
+    source: FrameName
+
+
+class HmdPose(WireModel):
+    """The headset's head pose and hands, in the virtual world frame ``W`` (right-handed)."""
+
+    type: Literal["hmd_pose"] = "hmd_pose"
+    stamp: Stamp
+    head: Pose
+    left: Hand | None = None
+    right: Hand | None = None
+
+
+class Bye(WireModel):
+    type: Literal["bye"] = "bye"
+    reason: str = Field(default="", max_length=512)
+
+
+# -- server -> client ----------------------------------------------------------------------------
+class Error(WireModel):
+    type: Literal["error"] = "error"
+    code: ErrorCode
+    message: str
+    reply_to: RequestId | None = None
+    supported: list[str] | None = None
+
+
+class Pong(WireModel):
+    type: Literal["pong"] = "pong"
+    reply_to: RequestId
+    server_time: float
+
+
+class Subscribed(WireModel):
+    type: Literal["subscribed"] = "subscribed"
+    reply_to: RequestId
+    topic: TopicName
+
+
+class Unsubscribed(WireModel):
+    type: Literal["unsubscribed"] = "unsubscribed"
+    reply_to: RequestId
+    topic: TopicName
+
+
+class LeaseState(WireModel):
+    """Reply to lease requests, and pushed unprompted when this client loses the lease."""
+
+    type: Literal["lease"] = "lease"
+    reply_to: RequestId | None = None
+    held: bool
+    holder: str | None = None
+
+
+class FrameReply(WireModel):
+    type: Literal["frame"] = "frame"
+    reply_to: RequestId
+    transform: FrameSample
+
+
+class Alert(WireModel):
+    type: Literal["alert"] = "alert"
+    level: Literal["info", "warning", "error"]
+    code: str
+    message: str
+    stamp: Stamp = 0.0
+
+
+ClientMessage = Annotated[
+    Hello | Subscribe | Unsubscribe | Ping | TakeLease | ReleaseLease | GetFrame | HmdPose | Bye,
+    Field(discriminator="type"),
+]
+ServerMessage = Annotated[
+    Welcome
+    | Error
+    | Pong
+    | Subscribed
+    | Unsubscribed
+    | LeaseState
+    | FrameReply
+    | Alert
+    | Bye
+    | StatusMessage
+    | FramesMessage
+    | HmdMessage
+    | SimMessage
+    | TrackingMessage
+    | RobotStateMessage
+    | ClickerMessage,
+    Field(discriminator="type"),
+]
+
+CLIENT_ADAPTER: TypeAdapter[ClientMessage] = TypeAdapter(ClientMessage)
+SERVER_ADAPTER: TypeAdapter[ServerMessage] = TypeAdapter(ServerMessage)
+
+STATE_CHANGING: frozenset[str] = frozenset({"take_lease", "release_lease", "hmd_pose"})
+"""Requests a viewer may not send."""

@@ -1,0 +1,185 @@
+"""Topic samples: what a subscription streams. The message ``type`` is the topic's name.
+
+Each topic has a QoS class: ``latest`` topics (poses, state) keep only the newest sample per
+client, so a slow client never sees a backlog; ``reliable`` topics (events) queue up to a bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from pydantic import Field
+
+from protocol.common import FrameName, Hand, Name, Pose, Stamp, Vec3, WireModel
+
+
+class TopicSample(WireModel):
+    seq: int = Field(default=0, ge=0, description="per-topic sequence number, per client")
+    stamp: Stamp = 0.0
+
+
+# -- status (1.0) --------------------------------------------------------------------------------
+class DeviceHealth(WireModel):
+    name: Name
+    state: str
+    ok: bool
+    simulated: bool
+    rate_hz: float = 0.0
+    detail: str = ""
+    counters: dict[str, int] = Field(default_factory=dict)
+
+
+class ClientInfo(WireModel):
+    session_id: str
+    client: str
+    role: Literal["operator", "viewer"]
+    lease: bool
+    address: str
+    topics: list[str] = Field(default_factory=list)
+
+
+class StatusMessage(TopicSample):
+    type: Literal["status"] = "status"
+    server_version: str
+    protocol_version: str
+    uptime_s: float
+    simulated: bool
+    devices: list[DeviceHealth] = Field(default_factory=list)
+    clients: list[ClientInfo] = Field(default_factory=list)
+
+
+# -- frames (1.0) --------------------------------------------------------------------------------
+class FrameSample(WireModel):
+    target: FrameName
+    source: FrameName
+    available: bool
+    pose: Pose | None = Field(default=None, description="T_target_source: source in target")
+    age_s: float | None = None
+    sources: list[str] = Field(default_factory=list)
+    reason: str = ""
+
+
+class FramesMessage(TopicSample):
+    type: Literal["frames"] = "frames"
+    transforms: list[FrameSample]
+
+
+# -- hmd (1.0): the operator's head and hands, as the daemon received them ------------------------
+class HmdMessage(TopicSample):
+    type: Literal["hmd"] = "hmd"
+    client: str
+    head: Pose
+    left: Hand | None = None
+    right: Hand | None = None
+
+
+# -- sim (1.0): ground truth of the simulated world ----------------------------------------------
+class TruthEdge(WireModel):
+    parent: FrameName
+    child: FrameName
+    pose: Pose = Field(description="T_parent_child: child expressed in parent")
+
+
+class SimMessage(TopicSample):
+    type: Literal["sim"] = "sim"
+    edges: list[TruthEdge]
+    joint_positions: list[float] = Field(default_factory=list, description="radians")
+    occluded: list[str] = Field(default_factory=list)
+
+
+# -- tracking (1.1): NDI tool poses --------------------------------------------------------------
+ToolStatus = Literal["ok", "missing", "partially_out_of_volume", "out_of_volume", "disabled"]
+
+
+class TrackedTool(WireModel):
+    name: Name
+    role: Literal["patient", "clicker", "tool", "hmd", "reference"]
+    frame: FrameName = "N"
+    child_frame: FrameName
+    visible: bool
+    pose: Pose | None = Field(default=None, description="null when not visible: never stale")
+    rms_error_m: float | None = Field(default=None, ge=0.0)
+    status: ToolStatus
+
+
+class TrackingMessage(TopicSample):
+    type: Literal["tracking"] = "tracking"
+    frame_number: int = Field(ge=0)
+    tools: list[TrackedTool]
+    system_status: list[str] = Field(default_factory=list)
+
+
+# -- robot_state (1.2): KUKA iiwa ----------------------------------------------------------------
+Joints7 = tuple[float, float, float, float, float, float, float]
+
+
+class RobotStateMessage(TopicSample):
+    type: Literal["robot_state"] = "robot_state"
+    session_state: str
+    quality: str
+    safety_state: str = "NORMAL_OPERATION"
+    control_mode: str = ""
+    client_command_mode: str = ""
+    q: Joints7 = Field(description="measured joint positions, radians")
+    torque: Joints7 = Field(description="measured joint torques, Nm")
+    external_torque: Joints7 = Field(description="estimated external torques, Nm")
+    commanded_q: Joints7 | None = None
+    flange: Pose | None = Field(default=None, description="flange in robot_base")
+    follower: str = "idle"
+
+
+# -- clicker (1.3) -------------------------------------------------------------------------------
+ClickerEvent = Literal["select_target", "nudge", "long_press", "confirm", "cancel", "lost", "found"]
+
+
+class ClickerMessage(TopicSample):
+    type: Literal["clicker"] = "clicker"
+    device_id: int = Field(ge=0)
+    event: ClickerEvent
+    velocity_m_s: tuple[float, float] | None = Field(
+        default=None, description="nudge velocity in the target's tangent plane, m/s"
+    )
+    buttons: int = Field(default=0, ge=0)
+    battery: float | None = Field(default=None, ge=0.0, le=1.0)
+    device_seq: int | None = Field(default=None, ge=0)
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    model: type[TopicSample]
+    qos: Literal["latest", "reliable"]
+    since_minor: int
+    simulated_only: bool = False
+    description: str = ""
+
+
+TOPICS: dict[str, Topic] = {
+    t.name: t
+    for t in (
+        Topic("status", StatusMessage, "latest", 0, description="daemon health, 1 Hz"),
+        Topic("frames", FramesMessage, "latest", 0, description="requested transforms"),
+        Topic("hmd", HmdMessage, "latest", 0, description="operator head and hands"),
+        Topic("sim", SimMessage, "latest", 0, True, description="simulated ground truth"),
+        Topic("tracking", TrackingMessage, "latest", 1, description="NDI tool poses"),
+        Topic("robot_state", RobotStateMessage, "latest", 2, description="iiwa state"),
+        Topic("clicker", ClickerMessage, "reliable", 3, description="clicker events"),
+    )
+}
+
+TopicName = Literal["status", "frames", "hmd", "sim", "tracking", "robot_state", "clicker"]
+
+__all__ = [
+    "TOPICS",
+    "ClickerMessage",
+    "FramesMessage",
+    "HmdMessage",
+    "RobotStateMessage",
+    "SimMessage",
+    "StatusMessage",
+    "Topic",
+    "TopicName",
+    "TrackingMessage",
+    "Vec3",
+]

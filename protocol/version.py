@@ -1,0 +1,47 @@
+"""Protocol version. Same major required; minors are backwards compatible.
+
+Each message family that lands bumps the minor. A peer that speaks a lower minor gets answers in
+that minor: the server then neither offers nor sends families newer than it.
+"""
+
+from __future__ import annotations
+
+import re
+
+from protocol.errors import ErrorCode, ProtocolError
+
+MAJOR = 1
+FAMILIES: dict[int, str] = {
+    0: "core: handshake, lease, subscriptions, status, frames, hmd, sim",
+    1: "tracking (NDI tool poses)",
+    2: "robot_state (KUKA iiwa over FRI)",
+    3: "clicker (hand-held pointer events)",
+}
+MINOR = max(FAMILIES)
+VERSION = f"{MAJOR}.{MINOR}"
+SUPPORTED = [VERSION]
+
+_VERSION_RE = re.compile(r"^(\d{1,4})\.(\d{1,4})$")
+
+
+def parse(version: str) -> tuple[int, int]:
+    m = _VERSION_RE.match(version)
+    if m is None:
+        raise ProtocolError(
+            ErrorCode.version_unsupported,
+            f"version must be 'MAJOR.MINOR', got {version!r}",
+            fatal=True,
+        )
+    return int(m.group(1)), int(m.group(2))
+
+
+def negotiate(client_version: str) -> tuple[int, int]:
+    """The version both sides speak: same major, the lower minor."""
+    major, minor = parse(client_version)
+    if major != MAJOR:
+        raise ProtocolError(
+            ErrorCode.version_unsupported,
+            f"this server speaks protocol {VERSION}; client asked for {client_version}",
+            fatal=True,
+        )
+    return MAJOR, min(minor, MINOR)

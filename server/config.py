@@ -1,0 +1,134 @@
+"""Daemon configuration: a TOML file validated by pydantic, plus command-line overrides.
+
+With no file every device is simulated and the daemon listens on 127.0.0.1:7300. A wrong key or
+value is a :class:`ConfigError` naming the key (``devices.ndi.port: ...``).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from protocol.framing import DEFAULT_MAX_FRAME
+from server.devices import clicker as clicker_adapter
+from server.devices import iiwa as iiwa_adapter
+from server.devices import ndi as ndi_adapter
+
+
+class ConfigError(ValueError):
+    """The configuration is invalid; the message names the key."""
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ServerConfig(Strict):
+    host: str = "127.0.0.1"
+    port: int = Field(default=7300, ge=0, le=65535)
+    token: str | None = Field(default=None, min_length=16, description="required off loopback")
+    max_frame_bytes: int = Field(default=DEFAULT_MAX_FRAME, ge=1024, le=256 * 1024 * 1024)
+    handshake_timeout_s: float = Field(default=5.0, gt=0.0, le=120.0)
+    reliable_queue_limit: int = Field(default=256, ge=1, le=100_000)
+    slow_client_timeout_s: float = Field(default=10.0, gt=0.0, le=3600.0)
+    status_rate_hz: float = Field(default=1.0, gt=0.0, le=50.0)
+    max_clients: int = Field(default=64, ge=1, le=10_000)
+    write_buffer_bytes: int = Field(default=256 * 1024, ge=4096)
+
+    @model_validator(mode="after")
+    def _token_off_loopback(self) -> ServerConfig:
+        if not _is_loopback(self.host) and not self.token:
+            raise ValueError(
+                f"listening on {self.host!r} (not loopback) requires server.token "
+                "(at least 16 characters)"
+            )
+        return self
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class LoggingConfig(Strict):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    format: Literal["text", "json"] = "text"
+
+
+class DevicesConfig(Strict):
+    ndi: ndi_adapter.Config = Field(default_factory=ndi_adapter.Config)
+    iiwa: iiwa_adapter.Config = Field(default_factory=iiwa_adapter.Config)
+    clicker: clicker_adapter.Config = Field(default_factory=clicker_adapter.Config)
+
+
+class DaemonConfig(Strict):
+    server: ServerConfig = Field(default_factory=ServerConfig)
+    logging: LoggingConfig = Field(default_factory=LoggingConfig)
+    devices: DevicesConfig = Field(default_factory=DevicesConfig)
+    data_dir: str = "./data"
+
+    @property
+    def simulated(self) -> bool:
+        """True when any device is simulated: the simulated world exists."""
+        return any(
+            getattr(self.devices, name).mode == "simulated"
+            for name in DevicesConfig.model_fields
+        )
+
+
+def _format(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors(include_url=False):
+        key = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        lines.append(f"{key}: {e['msg']}")
+    return "invalid configuration:\n  " + "\n  ".join(lines)
+
+
+def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    node = tree
+    parts = dotted.split(".")
+    for p in parts[:-1]:
+        child = node.setdefault(p, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"{dotted}: {p} is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``section.key=value`` with a TOML value (bare words are strings)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like section.key=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key, value
+
+
+def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DaemonConfig:
+    tree: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            tree = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"config file {p} does not exist") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
+    for key, value in (overrides or {}).items():
+        _set_dotted(tree, key, value)
+    try:
+        return DaemonConfig.model_validate(tree)
+    except ValidationError as e:
+        raise ConfigError(_format(e)) from None

@@ -1,0 +1,161 @@
+"""Topic fan-out and per-client outgoing queues (QoS).
+
+``latest`` topics keep one slot per client (the newest sample replaces an unsent one), so a slow
+client gets the newest pose and never a backlog. ``reliable`` messages (replies, alerts, events)
+queue up to a bound; a client that stays over the bound for ``slow_timeout`` seconds is
+disconnected by its session. Every sample is encoded once per encoding, not once per client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from protocol.codec import encode
+from protocol.framing import frame
+from protocol.messages import Encoding
+from protocol.topics import TOPICS, TopicSample
+
+
+class Outbox:
+    """One client's outgoing frames. Synchronous puts; the session's writer awaits ``get``."""
+
+    def __init__(self, limit: int, clock: Callable[[], float] = time.monotonic) -> None:
+        self.limit = limit
+        self.hard_limit = 4 * limit
+        self._clock = clock
+        self._latest: dict[str, bytes] = {}
+        self._reliable: deque[bytes] = deque()
+        self._event = asyncio.Event()
+        self.over_since: float | None = None
+        self.overwritten = 0  # latest samples replaced before they were sent
+        self.closed = False
+
+    def put_latest(self, key: str, data: bytes) -> None:
+        if self.closed:
+            return
+        if key in self._latest:
+            self.overwritten += 1
+        self._latest[key] = data
+        self._event.set()
+
+    def put_reliable(self, data: bytes) -> bool:
+        """Queue a frame; False if the hard limit is exceeded (the session must close)."""
+        if self.closed:
+            return True
+        self._reliable.append(data)
+        if len(self._reliable) > self.limit and self.over_since is None:
+            self.over_since = self._clock()
+        self._event.set()
+        return len(self._reliable) <= self.hard_limit
+
+    def over_for(self) -> float:
+        """Seconds the reliable queue has been above its bound (0 if not)."""
+        return 0.0 if self.over_since is None else self._clock() - self.over_since
+
+    @property
+    def reliable_len(self) -> int:
+        return len(self._reliable)
+
+    def pop_batch(self, budget: int = 65536) -> list[bytes]:
+        """Everything latest, then reliable frames up to ``budget`` bytes (at least one)."""
+        out = list(self._latest.values())
+        self._latest.clear()
+        size = 0
+        while self._reliable and (size < budget or not out):
+            d = self._reliable.popleft()
+            out.append(d)
+            size += len(d)
+        if len(self._reliable) <= self.limit:
+            self.over_since = None
+        if not self._reliable and not self._latest:
+            self._event.clear()
+        return out
+
+    async def get(self, budget: int = 65536) -> list[bytes]:
+        while True:
+            if self.closed:
+                return []
+            if self._latest or self._reliable:
+                return self.pop_batch(budget)
+            self._event.clear()
+            await self._event.wait()
+
+    def close(self) -> None:
+        self.closed = True
+        self._event.set()
+
+
+@dataclass(eq=False)
+class Subscription:
+    topic: str
+    outbox: Outbox
+    encoding: Encoding
+    min_interval: float = 0.0  # 1 / rate_hz
+    last_sent: float = -1e18
+    sent: int = 0
+    key: str = ""  # latest-slot key; distinct subscriptions of a topic need distinct keys
+
+    def __post_init__(self) -> None:
+        if not self.key:
+            self.key = self.topic
+
+
+@dataclass
+class Hub:
+    clock: Callable[[], float] = time.monotonic
+    subs: dict[str, set[Subscription]] = field(default_factory=dict)
+    seq: dict[str, int] = field(default_factory=dict)
+    published: dict[str, int] = field(default_factory=dict)
+
+    def add(self, sub: Subscription) -> None:
+        self.subs.setdefault(sub.topic, set()).add(sub)
+
+    def remove(self, sub: Subscription) -> None:
+        self.subs.get(sub.topic, set()).discard(sub)
+
+    def has_subscribers(self, topic: str) -> bool:
+        return bool(self.subs.get(topic))
+
+    def next_seq(self, topic: str) -> int:
+        n = self.seq.get(topic, 0) + 1
+        self.seq[topic] = n
+        return n
+
+    def publish(self, msg: TopicSample) -> int:
+        """Fan ``msg`` out to the topic's subscribers; return how many got it."""
+        topic = msg.type  # type: ignore[attr-defined]
+        subs = self.subs.get(topic)
+        self.published[topic] = self.published.get(topic, 0) + 1
+        if not subs:
+            return 0
+        latest = TOPICS[topic].qos == "latest"
+        frames: dict[Encoding, bytes] = {}
+        now = self.clock()
+        n = 0
+        for sub in list(subs):
+            if sub.min_interval and now - sub.last_sent < sub.min_interval:
+                continue
+            data = frames.get(sub.encoding)
+            if data is None:
+                data = frames[sub.encoding] = frame(encode(msg, sub.encoding))
+            if latest:
+                sub.outbox.put_latest(sub.key, data)
+            else:
+                sub.outbox.put_reliable(data)
+            sub.last_sent = now
+            sub.sent += 1
+            n += 1
+        return n
+
+    def send_to(self, sub: Subscription, msg: TopicSample) -> None:
+        """Deliver one sample to one subscription (per-subscription topics such as frames)."""
+        data = frame(encode(msg, sub.encoding))
+        if TOPICS[sub.topic].qos == "latest":
+            sub.outbox.put_latest(sub.key, data)
+        else:
+            sub.outbox.put_reliable(data)
+        sub.sent += 1

@@ -1,0 +1,413 @@
+"""One client connection: handshake, request dispatch, subscriptions, and its writer.
+
+The handshake (``hello`` -> ``welcome`` | ``error``) is always JSON; afterwards frames use the
+negotiated encoding. Any bad input gets a typed ``error`` and changes nothing; only fatal errors
+(handshake, framing) close the connection.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import logging
+import socket
+import uuid
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from protocol import codec
+from protocol.common import Pose
+from protocol.errors import ErrorCode, ProtocolError
+from protocol.framing import FrameDecoder
+from protocol.messages import (
+    STATE_CHANGING,
+    Bye,
+    Encoding,
+    Error,
+    FrameReply,
+    GetFrame,
+    Hello,
+    HmdPose,
+    LeaseState,
+    Ping,
+    Pong,
+    ReleaseLease,
+    Role,
+    Subscribe,
+    Subscribed,
+    TakeLease,
+    Unsubscribe,
+    Unsubscribed,
+    Welcome,
+)
+from protocol.topics import TOPICS, FrameSample, FramesMessage, HmdMessage
+from protocol.version import VERSION, negotiate
+from server import transforms as tf
+from server.hub import Outbox, Subscription
+from server.log import kv
+
+if TYPE_CHECKING:
+    from pydantic import BaseModel
+
+    from server.app import Daemon
+
+log = logging.getLogger("ramsd.session")
+READ_CHUNK = 65536
+
+
+def pose_of(T: np.ndarray, frame: str, stamp: float) -> Pose:
+    p, q = tf.to_pos_quat(T)
+    return Pose(position=(p[0], p[1], p[2]), orientation=(q[0], q[1], q[2], q[3]), frame=frame, stamp=stamp)
+
+
+def matrix_of(p: Pose) -> np.ndarray:
+    return tf.from_pos_quat(p.position, p.orientation)
+
+
+class ClientSession:
+    def __init__(
+        self, daemon: Daemon, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        self.daemon = daemon
+        self.reader = reader
+        self.writer = writer
+        self.session_id = uuid.uuid4().hex[:12]
+        peer = writer.get_extra_info("peername")
+        self.address = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
+        cfg = daemon.config.server
+        self.decoder = FrameDecoder(cfg.max_frame_bytes)
+        self.outbox = Outbox(cfg.reliable_queue_limit, daemon.clock)
+        self.client = "?"
+        self.role = Role.viewer
+        self.encoding = Encoding.json
+        self.minor = 0
+        self.subs: dict[str, Subscription] = {}
+        self._tasks: list[asyncio.Task[None]] = []
+        self._closing = False
+        self._close_reason = ""
+        self._payloads: list[bytes] = []
+
+    def __repr__(self) -> str:
+        return (
+            f"<ClientSession {self.session_id} {self.client!r} {self.role.value} {self.address} "
+            f"subs={sorted(self.subs)}>"
+        )
+
+    @property
+    def has_lease(self) -> bool:
+        return self.daemon.lease_holder is self
+
+    # -- life cycle ----------------------------------------------------------------------------
+    async def run(self) -> None:
+        sock = self.writer.get_extra_info("socket")
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        transport = self.writer.transport
+        transport.set_write_buffer_limits(high=self.daemon.config.server.write_buffer_bytes)
+        try:
+            hello = await self._handshake()
+            if hello is None:
+                return
+            self.daemon.register(self)
+            writer_task = asyncio.create_task(self._write_loop(), name=f"writer-{self.session_id}")
+            self._tasks.append(writer_task)
+            await self._read_loop()
+        except (ConnectionError, asyncio.IncompleteReadError):
+            pass
+        finally:
+            await self._teardown()
+
+    async def _handshake(self) -> Hello | None:
+        timeout = self.daemon.config.server.handshake_timeout_s
+        try:
+            payload = await asyncio.wait_for(self._next_payload(), timeout)
+        except TimeoutError:
+            await self._fail(ProtocolError(ErrorCode.handshake_timeout, f"no hello within {timeout:g} s", fatal=True))
+            return None
+        except ProtocolError as e:
+            await self._fail(e)
+            return None
+        if payload is None:
+            return None
+        try:
+            hello = codec.decode_hello(payload)
+            _, self.minor = negotiate(hello.version)
+        except ProtocolError as e:
+            await self._fail(e)
+            return None
+        token = self.daemon.config.server.token
+        if token is not None and not hmac.compare_digest(
+            (hello.token or "").encode(), token.encode()
+        ):
+            log.warning("rejected client: bad token", **kv(client=hello.client, addr=self.address))
+            await self._fail(ProtocolError(ErrorCode.unauthorized, "wrong or missing token", fatal=True))
+            return None
+        if self.daemon.stopping:
+            await self._fail(ProtocolError(ErrorCode.shutting_down, "the daemon is shutting down", fatal=True))
+            return None
+        self.client = hello.client
+        self.role = hello.role
+        self.encoding = next(e for e in hello.encodings)  # both encodings are supported
+        if self.role == Role.operator and self.daemon.lease_holder is None:
+            self.daemon.grant_lease(self, forced=False)
+        welcome = Welcome(
+            version=f"1.{self.minor}",
+            encoding=self.encoding,
+            session_id=self.session_id,
+            server_version=self.daemon.server_version,
+            role=self.role,
+            lease=self.has_lease,
+            capabilities=self.daemon.capabilities(),
+            topics=[n for n, t in TOPICS.items() if t.since_minor <= self.minor and self.daemon.topic_available(n)],
+        )
+        self.writer.write(codec.encode_frame(welcome, Encoding.json))
+        await self.writer.drain()
+        log.info(
+            "client connected",
+            **kv(client=self.client, role=self.role.value, addr=self.address,
+                 session=self.session_id, version=f"1.{self.minor}", encoding=self.encoding.value),
+        )
+        return hello
+
+    async def _next_payload(self) -> bytes | None:
+        while not self._payloads:
+            data = await self.reader.read(READ_CHUNK)
+            if not data:
+                if self.decoder.buffered:
+                    raise ProtocolError(
+                        ErrorCode.bad_frame,
+                        f"connection closed inside a frame ({self.decoder.buffered} bytes pending)",
+                        fatal=True,
+                    )
+                return None
+            self._payloads.extend(self.decoder.feed(data))
+        return self._payloads.pop(0)
+
+    async def _read_loop(self) -> None:
+        while not self._closing:
+            try:
+                payload = await self._next_payload()
+            except ProtocolError as e:
+                await self._fail(e)
+                return
+            if payload is None:
+                self._close_reason = self._close_reason or "client closed"
+                return
+            if not payload:
+                continue  # keepalive
+            try:
+                msg = codec.decode_client(payload, self.encoding)
+                self._dispatch(msg)
+            except ProtocolError as e:
+                self.send(Error(code=e.code, message=e.message, reply_to=_request_id(payload, self.encoding)))
+                if e.fatal:
+                    await self.close(e.message)
+                    return
+            except Exception:
+                log.exception("internal error handling a request", **kv(session=self.session_id))
+                self.send(Error(code=ErrorCode.internal, message="internal error; see the daemon log"))
+
+    async def _write_loop(self) -> None:
+        slow_timeout = self.daemon.config.server.slow_client_timeout_s
+        try:
+            while True:
+                batch = await self.outbox.get()
+                if not batch:
+                    return
+                self.writer.write(b"".join(batch))
+                await self.writer.drain()
+                if self.outbox.over_for() > slow_timeout:
+                    await self.close("slow_consumer")
+                    return
+        except (ConnectionError, RuntimeError):
+            self._closing = True
+        except asyncio.CancelledError:
+            raise
+
+    def check_slow(self) -> None:
+        """Called by the daemon's tick: disconnect a client stuck over its reliable bound."""
+        slow_timeout = self.daemon.config.server.slow_client_timeout_s
+        if self.outbox.over_for() > slow_timeout or self.outbox.reliable_len > self.outbox.hard_limit:
+            log.warning(
+                "disconnecting slow client",
+                **kv(client=self.client, session=self.session_id, queued=self.outbox.reliable_len),
+            )
+            self._abort(f"slow_consumer: reliable queue over {self.outbox.limit} for {slow_timeout:g} s")
+
+    def _abort(self, reason: str) -> None:
+        """Close now without waiting for queued data (the client does not read)."""
+        self._closing = True
+        self._close_reason = reason
+        self.outbox.close()
+        self.writer.transport.abort()
+
+    async def _fail(self, e: ProtocolError) -> None:
+        extra: dict[str, object] = {}
+        if e.code == ErrorCode.version_unsupported:
+            extra["supported"] = [VERSION]
+        err = Error(code=e.code, message=e.message, **extra)  # type: ignore[arg-type]
+        log.info("closing connection", **kv(addr=self.address, code=e.code.value, reason=e.message))
+        with contextlib.suppress(ConnectionError, RuntimeError):
+            enc = self.encoding if self.daemon.is_registered(self) else Encoding.json
+            self.writer.write(codec.encode_frame(err, enc))
+            await asyncio.wait_for(self.writer.drain(), 1.0)
+        self._closing = True
+        self._close_reason = e.message
+
+    async def close(self, reason: str) -> None:
+        """Send ``bye`` after what is queued, then close."""
+        if self._closing:
+            return
+        self._closing = True
+        self._close_reason = reason
+        with contextlib.suppress(ConnectionError, RuntimeError, TimeoutError):
+            for data in self.outbox.pop_batch(budget=1 << 30):
+                self.writer.write(data)
+            self.writer.write(codec.encode_frame(Bye(reason=reason), self.encoding))
+            await asyncio.wait_for(self.writer.drain(), 1.0)
+        self.outbox.close()
+        self.writer.transport.close()
+
+    async def _teardown(self) -> None:
+        self._closing = True
+        self.outbox.close()
+        for sub in self.subs.values():
+            self.daemon.unsubscribe(self, sub)
+        self.subs.clear()
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        was = self.daemon.is_registered(self)
+        self.daemon.unregister(self)
+        with contextlib.suppress(Exception):
+            self.writer.close()
+        if was:
+            log.info(
+                "client disconnected",
+                **kv(client=self.client, session=self.session_id, reason=self._close_reason or "closed"),
+            )
+
+    # -- sending -------------------------------------------------------------------------------
+    def send(self, msg: BaseModel) -> None:
+        """Queue a reliable message (reply, alert, error)."""
+        if not self.outbox.put_reliable(codec.encode_frame(msg, self.encoding)):
+            self._abort("slow_consumer: reliable queue overflow")
+
+    # -- dispatch ------------------------------------------------------------------------------
+    def _dispatch(self, msg: object) -> None:
+        kind = getattr(msg, "type", "")
+        if kind in STATE_CHANGING and self.role != Role.operator:
+            raise ProtocolError(ErrorCode.forbidden, f"'{kind}' needs the operator role; this client is a viewer")
+        match msg:
+            case Ping(id=rid):
+                self.send(Pong(reply_to=rid, server_time=self.daemon.clock()))
+            case Subscribe():
+                self._subscribe(msg)
+            case Unsubscribe(id=rid, topic=topic):
+                sub = self.subs.pop(topic, None)
+                if sub is not None:
+                    self.daemon.unsubscribe(self, sub)
+                self.send(Unsubscribed(reply_to=rid, topic=topic))
+            case TakeLease(id=rid, force=force):
+                holder = self.daemon.lease_holder
+                if holder is not None and holder is not self and not force:
+                    raise _lease_held(holder, rid)
+                if holder is not self:
+                    self.daemon.grant_lease(self, forced=force)
+                self.send(LeaseState(reply_to=rid, held=True, holder=self.client))
+            case ReleaseLease(id=rid):
+                if self.has_lease:
+                    self.daemon.release_lease(self)
+                holder = self.daemon.lease_holder
+                self.send(LeaseState(reply_to=rid, held=False, holder=holder.client if holder else None))
+            case GetFrame(id=rid, target=target, source=source):
+                self.send(FrameReply(reply_to=rid, transform=self.daemon.frame_sample(target, source)))
+            case HmdPose():
+                if not self.has_lease:
+                    holder = self.daemon.lease_holder
+                    raise _lease_held(holder, None)
+                self.daemon.on_hmd_pose(self, msg)
+            case Bye(reason=reason):
+                self._closing = True
+                self._close_reason = f"client said bye: {reason}" if reason else "client said bye"
+            case Hello():
+                raise ProtocolError(ErrorCode.invalid_message, "hello was already received")
+            case _:
+                raise ProtocolError(ErrorCode.unknown_type, f"unexpected message {kind!r}")
+
+    def _subscribe(self, msg: Subscribe) -> None:
+        topic = TOPICS[msg.topic]
+        if topic.since_minor > self.minor:
+            raise ProtocolError(
+                ErrorCode.unknown_topic,
+                f"topic {msg.topic!r} needs protocol 1.{topic.since_minor}; this session speaks 1.{self.minor}",
+            )
+        if topic.simulated_only and not self.daemon.simulated:
+            raise ProtocolError(ErrorCode.not_simulated, f"topic {msg.topic!r} exists only in simulated mode")
+        if msg.topic == "frames" and not msg.frames:
+            raise ProtocolError(ErrorCode.invalid_message, "the frames topic needs 'frames': [{target, source}, ...]")
+        old = self.subs.pop(msg.topic, None)
+        if old is not None:
+            self.daemon.unsubscribe(self, old)
+        sub = Subscription(
+            topic=msg.topic,
+            outbox=self.outbox,
+            encoding=self.encoding,
+            min_interval=(1.0 / msg.rate_hz) if (msg.rate_hz and msg.topic != "frames") else 0.0,
+        )
+        self.subs[msg.topic] = sub
+        self.send(Subscribed(reply_to=msg.id, topic=msg.topic))
+        if msg.topic == "frames":
+            assert msg.frames is not None
+            pairs = [(f.target, f.source) for f in msg.frames]
+            task = asyncio.create_task(self._stream_frames(sub, pairs, msg.rate_hz or 30.0))
+            self._tasks.append(task)
+            sub.key = f"frames:{id(task)}"
+        else:
+            self.daemon.subscribe(self, sub)
+
+    async def _stream_frames(self, sub: Subscription, pairs: list[tuple[str, str]], rate: float) -> None:
+        period = 1.0 / rate
+        loop = asyncio.get_running_loop()
+        next_t = loop.time()
+        while self.subs.get("frames") is sub and not self._closing:
+            samples = [self.daemon.frame_sample(t, s) for t, s in pairs]
+            msg = FramesMessage(
+                seq=sub.sent + 1, stamp=self.daemon.clock(), transforms=samples
+            )
+            self.daemon.hub.send_to(sub, msg)
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - loop.time()))
+
+    def hmd_message(self, msg: HmdPose, seq: int) -> HmdMessage:
+        return HmdMessage(seq=seq, stamp=msg.stamp, client=self.client, head=msg.head, left=msg.left, right=msg.right)
+
+
+def _lease_held(holder: ClientSession | None, rid: int | None) -> ProtocolError:
+    who = f"{holder.client!r} ({holder.session_id})" if holder else "nobody"
+    return ProtocolError(ErrorCode.lease_held, f"the control lease is held by {who}; take_lease with force to take it")
+
+
+def _request_id(payload: bytes, encoding: Encoding) -> int | None:
+    """Best effort: the ``id`` of a request that failed validation, for ``reply_to``."""
+    try:
+        if encoding == Encoding.json:
+            import json
+
+            obj = json.loads(payload)
+        else:
+            import msgpack
+
+            obj = msgpack.unpackb(payload, raw=False)
+    except Exception:
+        return None
+    rid = obj.get("id") if isinstance(obj, dict) else None
+    return rid if isinstance(rid, int) and not isinstance(rid, bool) and 0 <= rid <= 2**53 else None
+
+
+__all__ = ["ClientSession", "FrameSample", "matrix_of", "pose_of"]
