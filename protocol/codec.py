@@ -28,7 +28,7 @@ def encode(msg: BaseModel, encoding: Encoding | str = Encoding.json) -> bytes:
     if encoding == Encoding.json:
         return msg.model_dump_json(exclude_none=True).encode()
     if encoding == Encoding.msgpack:
-        return msgpack.packb(msg.model_dump(mode="json", exclude_none=True), use_bin_type=True)  # type: ignore[no-any-return]
+        return msgpack.packb(msg.model_dump(mode="json", exclude_none=True), use_bin_type=True)
     raise ValueError(f"unknown encoding {encoding!r}")
 
 
@@ -42,7 +42,9 @@ def _classify(err: ValidationError) -> ProtocolError:
     kind = first["type"]
     loc = ".".join(str(p) for p in first["loc"])
     if kind == "json_invalid":
-        return ProtocolError(ErrorCode.invalid_payload, f"payload is not valid JSON: {first['msg']}")
+        return ProtocolError(
+            ErrorCode.invalid_payload, f"payload is not valid JSON: {first['msg']}"
+        )
     if kind == "union_tag_invalid":
         ctx = first.get("ctx", {})
         return ProtocolError(
@@ -51,9 +53,8 @@ def _classify(err: ValidationError) -> ProtocolError:
         )
     if kind == "union_tag_not_found":
         return ProtocolError(ErrorCode.invalid_message, "message has no 'type' field")
-    if kind in ("model_attributes_type", "model_type", "dict_type"):
-        if not first["loc"]:
-            return ProtocolError(ErrorCode.invalid_message, "a message must be an object")
+    if kind in ("model_attributes_type", "model_type", "dict_type") and not first["loc"]:
+        return ProtocolError(ErrorCode.invalid_message, "a message must be an object")
     detail = "; ".join(
         f"{'.'.join(str(p) for p in e['loc'][1:]) or '(message)'}: {e['msg']}" for e in errors[:5]
     )
@@ -103,7 +104,9 @@ def decode_hello(payload: bytes) -> Hello:
         msg = decode_client(payload, Encoding.json)
     except ProtocolError as e:
         code = e.code if e.code != ErrorCode.unknown_type else ErrorCode.handshake_required
-        raise ProtocolError(code, f"first frame must be a JSON hello: {e.message}", fatal=True) from None
+        raise ProtocolError(
+            code, f"first frame must be a JSON hello: {e.message}", fatal=True
+        ) from None
     if not isinstance(msg, Hello):
         raise ProtocolError(
             ErrorCode.handshake_required,

@@ -33,8 +33,7 @@ def _unit_quaternion(q: tuple[float, float, float, float]) -> tuple[float, float
     n = math.sqrt(sum(v * v for v in q))
     if abs(n - 1.0) > QUAT_NORMALISE_TOL:
         raise ValueError(
-            f"quaternion norm {n:.6g} is not 1 within {QUAT_NORMALISE_TOL} "
-            "(order is [x, y, z, w])"
+            f"quaternion norm {n:.6g} is not 1 within {QUAT_NORMALISE_TOL} (order is [x, y, z, w])"
         )
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 

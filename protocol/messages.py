@@ -16,8 +16,8 @@ from protocol.common import FrameName, Hand, Pose, Stamp, WireModel
 from protocol.errors import ErrorCode
 from protocol.topics import (
     ClickerMessage,
-    FramesMessage,
     FrameSample,
+    FramesMessage,
     HmdMessage,
     RobotStateMessage,
     SimMessage,

@@ -73,7 +73,9 @@ class Daemon:
 
     def __repr__(self) -> str:
         state = "stopping" if self.stopping else ("running" if self._server else "new")
-        return f"<Daemon {self.config.server.host}:{self.port} {state} clients={len(self.sessions)}>"
+        return (
+            f"<Daemon {self.config.server.host}:{self.port} {state} clients={len(self.sessions)}>"
+        )
 
     # -- life cycle ----------------------------------------------------------------------------
     async def start(self) -> None:
@@ -90,8 +92,13 @@ class Daemon:
             self._tasks.append(asyncio.create_task(self._sim_loop(), name="sim"))
         log.info(
             "ramsd listening",
-            **kv(host=cfg.host, port=self.port, protocol=VERSION, simulated=self.simulated,
-                 devices=",".join(sorted(self.devices)) or "none"),
+            **kv(
+                host=cfg.host,
+                port=self.port,
+                protocol=VERSION,
+                simulated=self.simulated,
+                devices=",".join(sorted(self.devices)) or "none",
+            ),
         )
 
     async def _start_devices(self) -> None:
@@ -197,7 +204,12 @@ class Daemon:
         if old is not None and old is not s:
             log.warning(
                 "control lease taken by force",
-                **kv(by=s.client, session=s.session_id, from_client=old.client, from_session=old.session_id),
+                **kv(
+                    by=s.client,
+                    session=s.session_id,
+                    from_client=old.client,
+                    from_session=old.session_id,
+                ),
             )
             old.send(LeaseState(held=False, holder=s.client))
         else:
@@ -220,7 +232,12 @@ class Daemon:
         try:
             msg = spec.model.model_validate({**body, "seq": self.hub.next_seq(topic)})
         except ValidationError as e:
-            self._ratelog.warning(f"invalid:{topic}", "device published an invalid sample", topic=topic, error=str(e).splitlines()[0:3])
+            self._ratelog.warning(
+                f"invalid:{topic}",
+                "device published an invalid sample",
+                topic=topic,
+                error=str(e).splitlines()[0:3],
+            )
             return
         self.hub.publish(msg)
 
@@ -253,7 +270,9 @@ class Daemon:
         if msg.head.frame != "W":
             from protocol.errors import ErrorCode, ProtocolError
 
-            raise ProtocolError(ErrorCode.invalid_pose, f"head pose must be in frame 'W', not {msg.head.frame!r}")
+            raise ProtocolError(
+                ErrorCode.invalid_pose, f"head pose must be in frame 'W', not {msg.head.frame!r}"
+            )
         T_W_H = matrix_of(msg.head)
         now = self.clock()
         self.frames.set("W", "H", T_W_H, stamp=now, source=f"hmd:{s.client}")
@@ -270,7 +289,9 @@ class Daemon:
                 continue
             dev = self.devices.get(name)
             if dev is None:
-                st = DeviceStatus(state="unavailable", ok=False, detail=self.device_faults.get(name, ""))
+                st = DeviceStatus(
+                    state="unavailable", ok=False, detail=self.device_faults.get(name, "")
+                )
             else:
                 try:
                     st = dev.status()
@@ -278,8 +299,13 @@ class Daemon:
                     st = DeviceStatus(state="fault", ok=False, detail=f"status() failed: {e}")
             out.append(
                 DeviceHealth(
-                    name=name, state=st.state, ok=st.ok, simulated=mode == "simulated",
-                    rate_hz=st.rate_hz, detail=st.detail, counters=st.counters,
+                    name=name,
+                    state=st.state,
+                    ok=st.ok,
+                    simulated=mode == "simulated",
+                    rate_hz=st.rate_hz,
+                    detail=st.detail,
+                    counters=st.counters,
                 )
             )
         return out
@@ -295,8 +321,12 @@ class Daemon:
             devices=self.device_health(),
             clients=[
                 ClientInfo(
-                    session_id=s.session_id, client=s.client, role=s.role.value,
-                    lease=s.has_lease, address=s.address, topics=sorted(s.subs),
+                    session_id=s.session_id,
+                    client=s.client,
+                    role=s.role.value,
+                    lease=s.has_lease,
+                    address=s.address,
+                    topics=sorted(s.subs),
                 )
                 for s in self.sessions.values()
             ],

@@ -37,7 +37,14 @@ class ServerConfig(Strict):
     slow_client_timeout_s: float = Field(default=10.0, gt=0.0, le=3600.0)
     status_rate_hz: float = Field(default=1.0, gt=0.0, le=50.0)
     max_clients: int = Field(default=64, ge=1, le=10_000)
-    write_buffer_bytes: int = Field(default=256 * 1024, ge=4096)
+    write_buffer_bytes: int = Field(
+        default=64 * 1024, ge=4096, description="user-space send buffer high-water mark"
+    )
+    socket_send_buffer_bytes: int = Field(
+        default=64 * 1024,
+        ge=4096,
+        description="kernel send buffer per client: bounds what a slow client can have in flight",
+    )
 
     @model_validator(mode="after")
     def _token_off_loopback(self) -> ServerConfig:
@@ -79,8 +86,7 @@ class DaemonConfig(Strict):
     def simulated(self) -> bool:
         """True when any device is simulated: the simulated world exists."""
         return any(
-            getattr(self.devices, name).mode == "simulated"
-            for name in DevicesConfig.model_fields
+            getattr(self.devices, name).mode == "simulated" for name in DevicesConfig.model_fields
         )
 
 
@@ -116,7 +122,9 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key, value
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DaemonConfig:
+def load_config(
+    path: str | Path | None = None, overrides: dict[str, Any] | None = None
+) -> DaemonConfig:
     tree: dict[str, Any] = {}
     if path is not None:
         p = Path(path)

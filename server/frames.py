@@ -10,6 +10,7 @@ plain identifiers, so a lab can add its own markers.
 
 from __future__ import annotations
 
+import itertools
 import re
 import threading
 from collections import deque
@@ -192,7 +193,7 @@ class FrameGraph:
             T = np.eye(4)
             oldest = float("inf")
             sources: list[str] = []
-            for a, b in zip(path, path[1:], strict=False):
+            for a, b in itertools.pairwise(path):
                 e = self._edges.get((a, b))
                 M = e.T if e is not None else None
                 if e is None:

@@ -24,7 +24,8 @@ class TextFormatter(logging.Formatter):
         ts = time.strftime("%H:%M:%S", time.localtime(record.created))
         fields = getattr(record, _RESERVED, None) or {}
         extra = "".join(f" {k}={_short(v)}" for k, v in fields.items())
-        line = f"{ts}.{int(record.msecs):03d} {record.levelname:<7} {record.name}: {record.getMessage()}{extra}"
+        head = f"{ts}.{int(record.msecs):03d} {record.levelname:<7} {record.name}"
+        line = f"{head}: {record.getMessage()}{extra}"
         if record.exc_info:
             line += "\n" + self.formatException(record.exc_info)
         return line

@@ -59,7 +59,9 @@ READ_CHUNK = 65536
 
 def pose_of(T: np.ndarray, frame: str, stamp: float) -> Pose:
     p, q = tf.to_pos_quat(T)
-    return Pose(position=(p[0], p[1], p[2]), orientation=(q[0], q[1], q[2], q[3]), frame=frame, stamp=stamp)
+    return Pose(
+        position=(p[0], p[1], p[2]), orientation=(q[0], q[1], q[2], q[3]), frame=frame, stamp=stamp
+    )
 
 
 def matrix_of(p: Pose) -> np.ndarray:
@@ -105,6 +107,11 @@ class ClientSession:
         if sock is not None:
             with contextlib.suppress(OSError):
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                sock.setsockopt(
+                    socket.SOL_SOCKET,
+                    socket.SO_SNDBUF,
+                    self.daemon.config.server.socket_send_buffer_bytes,
+                )
         transport = self.writer.transport
         transport.set_write_buffer_limits(high=self.daemon.config.server.write_buffer_bytes)
         try:
@@ -125,7 +132,11 @@ class ClientSession:
         try:
             payload = await asyncio.wait_for(self._next_payload(), timeout)
         except TimeoutError:
-            await self._fail(ProtocolError(ErrorCode.handshake_timeout, f"no hello within {timeout:g} s", fatal=True))
+            await self._fail(
+                ProtocolError(
+                    ErrorCode.handshake_timeout, f"no hello within {timeout:g} s", fatal=True
+                )
+            )
             return None
         except ProtocolError as e:
             await self._fail(e)
@@ -143,10 +154,14 @@ class ClientSession:
             (hello.token or "").encode(), token.encode()
         ):
             log.warning("rejected client: bad token", **kv(client=hello.client, addr=self.address))
-            await self._fail(ProtocolError(ErrorCode.unauthorized, "wrong or missing token", fatal=True))
+            await self._fail(
+                ProtocolError(ErrorCode.unauthorized, "wrong or missing token", fatal=True)
+            )
             return None
         if self.daemon.stopping:
-            await self._fail(ProtocolError(ErrorCode.shutting_down, "the daemon is shutting down", fatal=True))
+            await self._fail(
+                ProtocolError(ErrorCode.shutting_down, "the daemon is shutting down", fatal=True)
+            )
             return None
         self.client = hello.client
         self.role = hello.role
@@ -161,14 +176,24 @@ class ClientSession:
             role=self.role,
             lease=self.has_lease,
             capabilities=self.daemon.capabilities(),
-            topics=[n for n, t in TOPICS.items() if t.since_minor <= self.minor and self.daemon.topic_available(n)],
+            topics=[
+                n
+                for n, t in TOPICS.items()
+                if t.since_minor <= self.minor and self.daemon.topic_available(n)
+            ],
         )
         self.writer.write(codec.encode_frame(welcome, Encoding.json))
         await self.writer.drain()
         log.info(
             "client connected",
-            **kv(client=self.client, role=self.role.value, addr=self.address,
-                 session=self.session_id, version=f"1.{self.minor}", encoding=self.encoding.value),
+            **kv(
+                client=self.client,
+                role=self.role.value,
+                addr=self.address,
+                session=self.session_id,
+                version=f"1.{self.minor}",
+                encoding=self.encoding.value,
+            ),
         )
         return hello
 
@@ -202,13 +227,19 @@ class ClientSession:
                 msg = codec.decode_client(payload, self.encoding)
                 self._dispatch(msg)
             except ProtocolError as e:
-                self.send(Error(code=e.code, message=e.message, reply_to=_request_id(payload, self.encoding)))
+                self.send(
+                    Error(
+                        code=e.code, message=e.message, reply_to=_request_id(payload, self.encoding)
+                    )
+                )
                 if e.fatal:
                     await self.close(e.message)
                     return
             except Exception:
                 log.exception("internal error handling a request", **kv(session=self.session_id))
-                self.send(Error(code=ErrorCode.internal, message="internal error; see the daemon log"))
+                self.send(
+                    Error(code=ErrorCode.internal, message="internal error; see the daemon log")
+                )
 
     async def _write_loop(self) -> None:
         slow_timeout = self.daemon.config.server.slow_client_timeout_s
@@ -230,12 +261,17 @@ class ClientSession:
     def check_slow(self) -> None:
         """Called by the daemon's tick: disconnect a client stuck over its reliable bound."""
         slow_timeout = self.daemon.config.server.slow_client_timeout_s
-        if self.outbox.over_for() > slow_timeout or self.outbox.reliable_len > self.outbox.hard_limit:
+        if (
+            self.outbox.over_for() > slow_timeout
+            or self.outbox.reliable_len > self.outbox.hard_limit
+        ):
             log.warning(
                 "disconnecting slow client",
                 **kv(client=self.client, session=self.session_id, queued=self.outbox.reliable_len),
             )
-            self._abort(f"slow_consumer: reliable queue over {self.outbox.limit} for {slow_timeout:g} s")
+            self._abort(
+                f"slow_consumer: reliable queue over {self.outbox.limit} for {slow_timeout:g} s"
+            )
 
     def _abort(self, reason: str) -> None:
         """Close now without waiting for queued data (the client does not read)."""
@@ -248,7 +284,7 @@ class ClientSession:
         extra: dict[str, object] = {}
         if e.code == ErrorCode.version_unsupported:
             extra["supported"] = [VERSION]
-        err = Error(code=e.code, message=e.message, **extra)  # type: ignore[arg-type]
+        err = Error(code=e.code, message=e.message, **extra)
         log.info("closing connection", **kv(addr=self.address, code=e.code.value, reason=e.message))
         with contextlib.suppress(ConnectionError, RuntimeError):
             enc = self.encoding if self.daemon.is_registered(self) else Encoding.json
@@ -289,7 +325,11 @@ class ClientSession:
         if was:
             log.info(
                 "client disconnected",
-                **kv(client=self.client, session=self.session_id, reason=self._close_reason or "closed"),
+                **kv(
+                    client=self.client,
+                    session=self.session_id,
+                    reason=self._close_reason or "closed",
+                ),
             )
 
     # -- sending -------------------------------------------------------------------------------
@@ -302,7 +342,9 @@ class ClientSession:
     def _dispatch(self, msg: object) -> None:
         kind = getattr(msg, "type", "")
         if kind in STATE_CHANGING and self.role != Role.operator:
-            raise ProtocolError(ErrorCode.forbidden, f"'{kind}' needs the operator role; this client is a viewer")
+            raise ProtocolError(
+                ErrorCode.forbidden, f"'{kind}' needs the operator role; this client is a viewer"
+            )
         match msg:
             case Ping(id=rid):
                 self.send(Pong(reply_to=rid, server_time=self.daemon.clock()))
@@ -324,9 +366,13 @@ class ClientSession:
                 if self.has_lease:
                     self.daemon.release_lease(self)
                 holder = self.daemon.lease_holder
-                self.send(LeaseState(reply_to=rid, held=False, holder=holder.client if holder else None))
+                self.send(
+                    LeaseState(reply_to=rid, held=False, holder=holder.client if holder else None)
+                )
             case GetFrame(id=rid, target=target, source=source):
-                self.send(FrameReply(reply_to=rid, transform=self.daemon.frame_sample(target, source)))
+                self.send(
+                    FrameReply(reply_to=rid, transform=self.daemon.frame_sample(target, source))
+                )
             case HmdPose():
                 if not self.has_lease:
                     holder = self.daemon.lease_holder
@@ -345,12 +391,18 @@ class ClientSession:
         if topic.since_minor > self.minor:
             raise ProtocolError(
                 ErrorCode.unknown_topic,
-                f"topic {msg.topic!r} needs protocol 1.{topic.since_minor}; this session speaks 1.{self.minor}",
+                f"topic {msg.topic!r} needs protocol 1.{topic.since_minor}; "
+                f"this session speaks 1.{self.minor}",
             )
         if topic.simulated_only and not self.daemon.simulated:
-            raise ProtocolError(ErrorCode.not_simulated, f"topic {msg.topic!r} exists only in simulated mode")
+            raise ProtocolError(
+                ErrorCode.not_simulated, f"topic {msg.topic!r} exists only in simulated mode"
+            )
         if msg.topic == "frames" and not msg.frames:
-            raise ProtocolError(ErrorCode.invalid_message, "the frames topic needs 'frames': [{target, source}, ...]")
+            raise ProtocolError(
+                ErrorCode.invalid_message,
+                "the frames topic needs 'frames': [{target, source}, ...]",
+            )
         old = self.subs.pop(msg.topic, None)
         if old is not None:
             self.daemon.unsubscribe(self, old)
@@ -371,26 +423,36 @@ class ClientSession:
         else:
             self.daemon.subscribe(self, sub)
 
-    async def _stream_frames(self, sub: Subscription, pairs: list[tuple[str, str]], rate: float) -> None:
+    async def _stream_frames(
+        self, sub: Subscription, pairs: list[tuple[str, str]], rate: float
+    ) -> None:
         period = 1.0 / rate
         loop = asyncio.get_running_loop()
         next_t = loop.time()
         while self.subs.get("frames") is sub and not self._closing:
             samples = [self.daemon.frame_sample(t, s) for t, s in pairs]
-            msg = FramesMessage(
-                seq=sub.sent + 1, stamp=self.daemon.clock(), transforms=samples
-            )
+            msg = FramesMessage(seq=sub.sent + 1, stamp=self.daemon.clock(), transforms=samples)
             self.daemon.hub.send_to(sub, msg)
             next_t += period
             await asyncio.sleep(max(0.0, next_t - loop.time()))
 
     def hmd_message(self, msg: HmdPose, seq: int) -> HmdMessage:
-        return HmdMessage(seq=seq, stamp=msg.stamp, client=self.client, head=msg.head, left=msg.left, right=msg.right)
+        return HmdMessage(
+            seq=seq,
+            stamp=msg.stamp,
+            client=self.client,
+            head=msg.head,
+            left=msg.left,
+            right=msg.right,
+        )
 
 
 def _lease_held(holder: ClientSession | None, rid: int | None) -> ProtocolError:
     who = f"{holder.client!r} ({holder.session_id})" if holder else "nobody"
-    return ProtocolError(ErrorCode.lease_held, f"the control lease is held by {who}; take_lease with force to take it")
+    return ProtocolError(
+        ErrorCode.lease_held,
+        f"the control lease is held by {who}; take_lease with force to take it",
+    )
 
 
 def _request_id(payload: bytes, encoding: Encoding) -> int | None:

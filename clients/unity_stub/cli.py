@@ -1,8 +1,8 @@
 """``rams-stub``: the stub client's command line.
 
-    rams-stub status                       one status sample, readable
-    rams-stub watch TOPIC [--frame W:MRI]  print samples as JSON lines
-    rams-stub hmd --scenario reach-in      stream a scripted operator at 60 Hz
+rams-stub status                       one status sample, readable
+rams-stub watch TOPIC [--frame W:MRI]  print samples as JSON lines
+rams-stub hmd --scenario reach-in      stream a scripted operator at 60 Hz
 """
 
 from __future__ import annotations
@@ -23,7 +23,9 @@ from clients.unity_stub.unity import Vec3, quat_conj, rotate
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="rams-stub", description="A ramsd client that behaves like the HoloLens app.")
+    p = argparse.ArgumentParser(
+        prog="rams-stub", description="A ramsd client that behaves like the HoloLens app."
+    )
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=7300)
     p.add_argument("--token", default=None, help="the daemon's server.token, if it has one")
@@ -34,36 +36,52 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("watch", help="print a topic's samples as JSON lines")
     w.add_argument("topic")
     w.add_argument("--rate", type=float, default=None, help="max rate, Hz")
-    w.add_argument("--frame", action="append", default=[], metavar="TARGET:SOURCE", help="for the frames topic (repeatable)")
+    w.add_argument(
+        "--frame",
+        action="append",
+        default=[],
+        metavar="TARGET:SOURCE",
+        help="for the frames topic (repeatable)",
+    )
     w.add_argument("--count", type=int, default=0, help="stop after N samples (0 = never)")
     h = sub.add_parser("hmd", help="stream a scripted operator's head and hands")
     h.add_argument("--scenario", choices=sorted(SCENARIOS), default="reach-in")
     h.add_argument("--rate", type=float, default=60.0)
     h.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
-    h.add_argument("--force-lease", action="store_true", help="take the control lease from another operator")
+    h.add_argument(
+        "--force-lease", action="store_true", help="take the control lease from another operator"
+    )
     return p
 
 
 def _client(args: argparse.Namespace, role: str) -> StubClient:
-    return StubClient(args.host, args.port, name=args.name, role=role, token=args.token, encoding=args.encoding)
+    return StubClient(
+        args.host, args.port, name=args.name, role=role, token=args.token, encoding=args.encoding
+    )
 
 
 def format_status(s: dict[str, Any]) -> str:
     lines = [
-        f"ramsd {s['server_version']} (protocol {s['protocol_version']}), up {s['uptime_s']:.0f} s, "
-        f"{'simulated' if s['simulated'] else 'real hardware'}",
+        f"ramsd {s['server_version']} (protocol {s['protocol_version']}), "
+        f"up {s['uptime_s']:.0f} s, {'simulated' if s['simulated'] else 'real hardware'}",
         "devices:",
     ]
     for d in s.get("devices", []):
         flag = "ok " if d["ok"] else "ERR"
         sim = " (sim)" if d.get("simulated") else ""
-        lines.append(f"  {flag} {d['name']:<8}{sim:<6} {d['state']:<18} {d.get('rate_hz', 0):6.1f} Hz  {d.get('detail', '')}")
+        lines.append(
+            f"  {flag} {d['name']:<8}{sim:<6} {d['state']:<18} "
+            f"{d.get('rate_hz', 0):6.1f} Hz  {d.get('detail', '')}"
+        )
     if not s.get("devices"):
         lines.append("  (none)")
     lines.append("clients:")
     for c in s.get("clients", []):
         lease = " [lease]" if c["lease"] else ""
-        lines.append(f"  {c['client']} {c['role']}{lease} {c['address']} topics={','.join(c.get('topics', []))}")
+        lines.append(
+            f"  {c['client']} {c['role']}{lease} {c['address']} "
+            f"topics={','.join(c.get('topics', []))}"
+        )
     return "\n".join(lines)
 
 
@@ -79,7 +97,9 @@ async def cmd_watch(args: argparse.Namespace) -> int:
     if args.rate:
         params["rate_hz"] = args.rate
     if args.frame:
-        params["frames"] = [dict(zip(("target", "source"), f.split(":", 1), strict=True)) for f in args.frame]
+        params["frames"] = [
+            dict(zip(("target", "source"), f.split(":", 1), strict=True)) for f in args.frame
+        ]
     c = _client(args, "viewer")
     await c.connect()
     try:
@@ -107,7 +127,9 @@ def patient_in_w(sim: dict[str, Any]) -> Vec3 | None:
     edges = {(e["parent"], e["child"]): e for e in sim.get("edges", [])}
     try:
         n_w = edges[("N", "W")]
-        p_n = _mat_apply(edges[("N", "O_head")], _mat_apply(edges[("O_head", "MRI")], (0.0, 0.0, 0.0)))
+        p_n = _mat_apply(
+            edges[("N", "O_head")], _mat_apply(edges[("O_head", "MRI")], (0.0, 0.0, 0.0))
+        )
     except KeyError:
         return None
     q = tuple(n_w["pose"]["orientation"])
@@ -141,7 +163,9 @@ async def cmd_hmd(args: argparse.Namespace) -> int:
         period = 1.0 / args.rate
         t_start = time.monotonic()
         sent = 0
-        for msg in scenario(args.scenario, args.rate, args.duration, t0=time.time(), patient_in_w=target):
+        for msg in scenario(
+            args.scenario, args.rate, args.duration, t0=time.time(), patient_in_w=target
+        ):
             if not c.connected:
                 await c.wait_connected(timeout=30.0)
             with contextlib.suppress(ConnectionError):
@@ -177,10 +201,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"rams-stub: the daemon refused: {e}", file=sys.stderr)
         return 1
     except (OSError, TimeoutError) as e:
-        print(f"rams-stub: cannot reach ramsd at {args.host}:{args.port}: {e or 'timeout'}", file=sys.stderr)
+        print(
+            f"rams-stub: cannot reach ramsd at {args.host}:{args.port}: {e or 'timeout'}",
+            file=sys.stderr,
+        )
         return 1
 
 
 if __name__ == "__main__":
     sys.exit(main())
-

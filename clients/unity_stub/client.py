@@ -48,7 +48,9 @@ class Disconnected(ConnectionError):
 class Subscription:
     """An async iterator of one topic's samples. Latest-only topics keep only the newest."""
 
-    def __init__(self, client: StubClient, topic: str, params: dict[str, Any], latest: bool) -> None:
+    def __init__(
+        self, client: StubClient, topic: str, params: dict[str, Any], latest: bool
+    ) -> None:
         self.client = client
         self.topic = topic
         self.params = params

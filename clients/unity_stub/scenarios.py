@@ -36,7 +36,13 @@ assert len(JOINTS) == 26
 _FINGER_X = {"index": 0.022, "middle": 0.003, "ring": -0.015, "little": -0.030}
 _FINGER_BONES = (0.0, 0.07, 0.045, 0.025, 0.022)  # wrist->metacarpal base, then bone lengths
 _FINGER_SCALE = {"index": 0.95, "middle": 1.0, "ring": 0.95, "little": 0.8}
-_RADIUS = {"metacarpal": 0.012, "proximal": 0.010, "intermediate": 0.009, "distal": 0.008, "tip": 0.007}
+_RADIUS = {
+    "metacarpal": 0.012,
+    "proximal": 0.010,
+    "intermediate": 0.009,
+    "distal": 0.008,
+    "tip": 0.007,
+}
 
 DEFAULT_PATIENT_IN_W: Vec3 = (0.0, -0.7, -1.0)
 

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from server.simworld import SimWorld
 
 Publish = Callable[[str, dict[str, Any]], None]
-"""``publish(topic, data)``: ``data`` is validated against the topic's model in ``protocol.topics``."""
+"""``publish(topic, data)``; ``data`` is validated against the model in ``protocol.topics``."""
 
 
 @dataclass

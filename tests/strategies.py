@@ -1,0 +1,111 @@
+"""Hypothesis strategies for every protocol model, derived from the pydantic field definitions.
+
+(hypothesis's own ``from_type`` does not honour pydantic constraints on optional fields.)
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import types
+import typing
+from typing import Any
+
+import annotated_types as at
+from hypothesis import strategies as st
+from pydantic import BaseModel
+from pydantic.fields import FieldInfo
+
+from protocol import common
+
+FINITE = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def unit_quaternions(draw: st.DrawFn) -> tuple[float, float, float, float]:
+    v = [draw(st.floats(-1, 1)) for _ in range(4)]
+    n = math.sqrt(sum(x * x for x in v))
+    if n < 1e-3:
+        return (0.0, 0.0, 0.0, 1.0)
+    return (v[0] / n, v[1] / n, v[2] / n, v[3] / n)
+
+
+def _bounds(metadata: list[Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for m in metadata:
+        for attr in ("ge", "gt", "le", "lt", "min_length", "max_length", "pattern"):
+            v = getattr(m, attr, None)
+            if v is not None:
+                out[attr] = v
+        if isinstance(m, at.Interval):
+            for attr in ("ge", "gt", "le", "lt"):
+                if getattr(m, attr) is not None:
+                    out[attr] = getattr(m, attr)
+    return out
+
+
+def _is_quaternion(metadata: list[Any]) -> bool:
+    return any(getattr(m, "func", None) is common._unit_quaternion for m in metadata)
+
+
+def strategy(tp: Any, metadata: list[Any] | None = None) -> st.SearchStrategy[Any]:
+    metadata = list(metadata or [])
+    origin = typing.get_origin(tp)
+    if origin is typing.Annotated:
+        base, *extra = typing.get_args(tp)
+        flat: list[Any] = []
+        for e in extra:
+            flat.extend(e.metadata if isinstance(e, FieldInfo) else [e])
+        return strategy(base, metadata + flat)
+    if tp is type(None):
+        return st.none()
+    if _is_quaternion(metadata):
+        return unit_quaternions()
+    b = _bounds(metadata)
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return model_strategy(tp)
+    if origin is typing.Literal:
+        return st.sampled_from(typing.get_args(tp))
+    if origin in (typing.Union, types.UnionType):
+        return st.one_of([strategy(a, metadata) for a in typing.get_args(tp)])
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return st.sampled_from(list(tp))
+    if tp is bool:
+        return st.booleans()
+    if tp is int:
+        lo = b.get("ge", (b["gt"] + 1) if "gt" in b else -(2**31))
+        hi = b.get("le", (b["lt"] - 1) if "lt" in b else 2**31)
+        return st.integers(min_value=lo, max_value=min(hi, 2**40))
+    if tp is float:
+        lo = b.get("ge", b.get("gt", -1e6))
+        hi = b.get("le", b.get("lt", 1e6))
+        return st.floats(
+            min_value=lo,
+            max_value=hi,
+            exclude_min="gt" in b,
+            exclude_max="lt" in b,
+            allow_nan=False,
+            allow_infinity=False,
+        )
+    if tp is str:
+        if "pattern" in b:
+            return st.from_regex(b["pattern"], fullmatch=True).filter(
+                lambda s: b.get("min_length", 0) <= len(s) <= b.get("max_length", 64)
+            )
+        return st.text(min_size=b.get("min_length", 0), max_size=min(b.get("max_length", 40), 40))
+    if origin is tuple:
+        return st.tuples(*(strategy(a) for a in typing.get_args(tp)))
+    if origin is list:
+        (item,) = typing.get_args(tp)
+        return st.lists(
+            strategy(item), min_size=b.get("min_length", 0), max_size=min(b.get("max_length", 3), 3)
+        )
+    if origin is dict:
+        k, v = typing.get_args(tp)
+        return st.dictionaries(strategy(k), strategy(v), max_size=3)
+    raise NotImplementedError(f"no strategy for {tp!r}")
+
+
+def model_strategy(model: type[BaseModel]) -> st.SearchStrategy[BaseModel]:
+    fields = {name: strategy(f.annotation, f.metadata) for name, f in model.model_fields.items()}
+    return st.fixed_dictionaries(fields).map(lambda d: model.model_validate(d))
