@@ -1,0 +1,74 @@
+"""``rams-sim ndi``: the simulated tracker on a pty (prints the slave path) and optionally TCP."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+from typing import Any
+
+from devices.ndi.scripted import ScriptedWorld
+from devices.ndi.sim_server import SimServer
+from devices.ndi.simulator import SimConfig, TrackerCore
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser("ndi", help="NDI Polaris/Vega tracker (Combined API) on a pty")
+    p.add_argument(
+        "--tcp",
+        type=int,
+        default=None,
+        metavar="PORT",
+        help="also listen on TCP (Vega mode; 0 = ephemeral, Vega uses 8765)",
+    )
+    p.add_argument("--no-pty", action="store_true", help="TCP only")
+    p.add_argument("--noise-mm", type=float, default=0.25, help="3-D RMS position noise")
+    p.add_argument("--frame-rate", type=float, default=60.0, help="frame counter rate, Hz")
+    p.add_argument(
+        "--measurement-rate", type=float, default=60.0, help="new-pose rate, Hz (Vicra 20)"
+    )
+    p.add_argument("--apirev", default="G.001.005")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--static", action="store_true", help="tools do not move")
+    p.add_argument(
+        "--break-silence",
+        type=float,
+        default=0.3,
+        help="seconds of silence after TCIOFLUSH that count as a break",
+    )
+    p.add_argument(
+        "--no-check-baud", action="store_true", help="answer whatever baud the host's termios says"
+    )
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.set_defaults(func=run)  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    world = ScriptedWorld(moving=not args.static)
+    cfg = SimConfig(
+        noise_rms_m=args.noise_mm * 1e-3,
+        frame_rate_hz=args.frame_rate,
+        measurement_rate_hz=args.measurement_rate,
+        apirev=args.apirev,
+        seed=args.seed,
+    )
+    server = SimServer(
+        TrackerCore(world, cfg),
+        pty_enabled=not args.no_pty,
+        tcp_port=args.tcp,
+        core_factory=lambda: TrackerCore(world, cfg),
+        break_silence=args.break_silence,
+        check_baud=not args.no_check_baud,
+    )
+    done = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: done.set())
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    with server:
+        if server.slave_path:
+            print(server.slave_path, flush=True)
+        if server.tcp_port is not None:
+            print(f"tcp 127.0.0.1:{server.tcp_port}", flush=True)
+        done.wait(args.duration)
+    return 0
