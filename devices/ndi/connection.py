@@ -236,7 +236,7 @@ class NdiConnection:
             self._buf.clear()
             return NEED_DATA
         # IDLE: the only thing a device says unasked is RESET (it reset itself)
-        if RESET_REPLY.startswith(bytes(self._buf)):
+        if len(self._buf) < len(RESET_REPLY) and RESET_REPLY.startswith(bytes(self._buf)):
             return NEED_DATA
         if self._buf.startswith(RESET_REPLY):
             del self._buf[: len(RESET_REPLY)]

@@ -135,7 +135,7 @@ class TrackerCore:
         self.handles: dict[int, Handle] = {}
         self._line = bytearray()
         self._t0 = now  # frame counter origin (the first command's time if None)
-        self._cache: dict[tuple[int, int], DeviceSample] = {}
+        self._cache: dict[tuple[int, int, bool], DeviceSample] = {}
         self.faults: deque[FaultKind] = deque()  # applied to the next tracking replies
         self.muted = False  # a device that stopped answering (and ignores breaks)
         self.counters: dict[str, int] = {"commands": 0, "errors": 0, "tracking_replies": 0}
@@ -400,7 +400,7 @@ class TrackerCore:
         return 0.0 if self._t0 is None else self._t0
 
     def frame_at(self, t: float) -> int:
-        return int(max(0.0, t - self.t0) * self.config.frame_rate_hz) & 0xFFFFFFFF
+        return int(max(0.0, t - self.t0) * self.config.frame_rate_hz + 1e-6) & 0xFFFFFFFF
 
     def _measurement(self, now: float) -> tuple[int, float]:
         """Index and time of the latest measurement (its rate is separate from the counter's)."""
@@ -409,7 +409,7 @@ class TrackerCore:
         return k, self.t0 + k / rate
 
     def _sample(self, h: Handle, k: int, t: float, all_xf: bool) -> DeviceSample:
-        key = (h.number, k)
+        key = (h.number, k, all_xf)
         cached = self._cache.get(key)
         if cached is not None:
             return cached
