@@ -263,6 +263,8 @@ class NdiConnection:
         bad = next((b for b in scan if b not in _TEXT_OK), None)
         if bad is not None:
             raise self._fail(f"byte {bad:#04x} in a text reply to {cmd}", "garbage")
+        if j > self.max_text:
+            raise self._fail(f"text reply to {cmd} exceeds {self.max_text} bytes", "oversized")
         if j < 0:
             if len(buf) > self.max_text:
                 raise self._fail(f"text reply to {cmd} exceeds {self.max_text} bytes", "oversized")

@@ -150,7 +150,7 @@ class SimServer:
                 time.sleep(len(r) * 10 / self.core.baud)
             try:
                 if sock is None:
-                    os.write(self._master, r)
+                    self._write_pty(r)
                 else:
                     sock.sendall(r)
             except OSError as e:  # a full pty buffer or a gone client: the bytes are lost
@@ -159,6 +159,21 @@ class SimServer:
             self.counters["writes"] += 1
             if self.on_write is not None:
                 self.on_write(r, self.clock())
+
+    def _write_pty(self, data: bytes) -> None:
+        """One write() when it fits (always, for real replies); wait for room when it does not."""
+        view = memoryview(data)
+        deadline = self.clock() + 1.0
+        while view:
+            try:
+                n = os.write(self._master, view)
+            except BlockingIOError:
+                n = 0
+            view = view[n:]
+            if view:
+                if self.clock() > deadline:
+                    raise OSError(f"pty full, {len(view)} bytes dropped")
+                select.select([], [self._master], [], 0.05)
 
     def _run(self) -> None:
         while not self._stop.is_set():
