@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 Mat4 = NDArray[np.float64]
+_I3 = np.eye(3)
 
 
 class InvalidTransform(ValueError):
@@ -115,12 +116,22 @@ def validate(T: ArrayLike, name: str = "T", atol: float = 1e-6) -> Mat4:
     m = np.asarray(T, dtype=np.float64)
     if m.shape != (4, 4):
         raise InvalidTransform(f"{name}: expected shape (4, 4), got {m.shape}")
-    if not np.all(np.isfinite(m)):
+    if not np.isfinite(m).all():
         raise InvalidTransform(f"{name}: contains NaN or infinity")
-    if not np.allclose(m[3], (0.0, 0.0, 0.0, 1.0), atol=atol):
-        raise InvalidTransform(f"{name}: last row is {m[3].tolist()}, not [0, 0, 0, 1]")
+    # plain floats: the same tests as np.allclose (rtol 1e-5) and det(R), ~10x cheaper
+    # (set() is on the tracker's 60 Hz path)
+    last = m[3].tolist()
+    if not (
+        abs(last[0]) <= atol
+        and abs(last[1]) <= atol
+        and abs(last[2]) <= atol
+        and abs(last[3] - 1.0) <= atol + 1e-5
+    ):
+        raise InvalidTransform(f"{name}: last row is {last}, not [0, 0, 0, 1]")
     R = m[:3, :3]
-    err = float(np.max(np.abs(R.T @ R - np.eye(3))))
-    if err > atol or np.linalg.det(R) < 0:
+    err = float(np.abs(R.T @ R - _I3).max())
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    if err > atol or det < 0:
         raise InvalidTransform(f"{name}: rotation part not orthonormal (error {err:.2e})")
     return m

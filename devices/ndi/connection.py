@@ -70,7 +70,7 @@ RESET_REPLY = b"RESETBE6F\r"
 BINARY_START = b"\xc4\xa5"
 EXTENDED_START = b"\xc8\xa5"
 _HEX = frozenset(b"0123456789abcdefABCDEF")
-_TEXT_OK = frozenset(range(0x20, 0x7F)) | {0x0A}
+_TEXT_BYTES = bytes([0x0A, *range(0x20, 0x7F)])
 
 #: commands whose only successful reply is OKAY (or WARNINGxx for INIT/PINIT/PENA)
 EXPECTS_OKAY: frozenset[str] = frozenset(
@@ -259,10 +259,10 @@ class NdiConnection:
             if buf[:2] == EXTENDED_START:
                 raise self._fail(f"extended binary reply to {cmd} (not requested)", "unexpected")
         j = buf.find(b"\r")
-        scan = buf if j < 0 else buf[:j]
-        bad = next((b for b in scan if b not in _TEXT_OK), None)
-        if bad is not None:
-            raise self._fail(f"byte {bad:#04x} in a text reply to {cmd}", "garbage")
+        scan = bytes(buf if j < 0 else buf[:j])
+        bad = scan.translate(None, _TEXT_BYTES)  # what is left is not printable ASCII or LF
+        if bad:
+            raise self._fail(f"byte {bad[0]:#04x} in a text reply to {cmd}", "garbage")
         if j > self.max_text:
             raise self._fail(f"text reply to {cmd} exceeds {self.max_text} bytes", "oversized")
         if j < 0:

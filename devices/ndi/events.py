@@ -173,14 +173,15 @@ class ToolRecord:
         if self.position_m is None or self.quaternion_xyzw is None:
             return None
         x, y, z, w = self.quaternion_xyzw
-        T = np.eye(4)
-        T[:3, :3] = (
-            (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)),
-            (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)),
-            (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
+        px, py, pz = self.position_m
+        return np.array(
+            (
+                (1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), px),
+                (2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), py),
+                (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), pz),
+                (0.0, 0.0, 0.0, 1.0),
+            )
         )
-        T[:3, 3] = self.position_m
-        return T
 
 
 @dataclass(frozen=True)

@@ -48,10 +48,9 @@ def _to_ours(
     q_wxyz: Sequence[float], t_mm: Sequence[float], err_mm: float
 ) -> tuple[tuple[float, float, float, float], tuple[float, float, float], float] | None:
     """Scalar-first quaternion + mm -> ([x, y, z, w] unit, metres); None if not a pose."""
-    vals = (*q_wxyz, *t_mm, err_mm)
-    if not all(math.isfinite(v) for v in vals):
-        return None  # NaN data (e.g. a bad .rom, spec §5): the tool is missing, not an error
     w, x, y, z = q_wxyz
+    if not math.isfinite(w + x + y + z + t_mm[0] + t_mm[1] + t_mm[2] + err_mm):
+        return None  # NaN data (e.g. a bad .rom, spec §5): the tool is missing, not an error
     n = math.sqrt(w * w + x * x + y * y + z * z)
     if not 0.5 < n < 1.5:  # TX rounds to 4 decimals; anything far from unit is not a rotation
         return None

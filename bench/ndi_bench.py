@@ -1,0 +1,147 @@
+"""NDI benchmark: parse time of 6-tool BX and TX replies; end-to-end latency over the pty.
+
+End to end = from the simulator's write() of a BX reply to the frame-graph update the daemon
+adapter's callback makes from it, polling at 60 Hz through a real pty (simulator thread <-> our
+asyncio driver). Budget: p99 < 2 ms. The last stdout line is one JSON object.
+
+    python bench/ndi_bench.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from devices.ndi import rom as romlib
+from devices.ndi import state as st
+from devices.ndi.commands import Command
+from devices.ndi.connection import NdiConnection
+from devices.ndi.driver import DriverOptions, NdiDriver, ToolConfig, TrackingFrame
+from devices.ndi.scripted import ScriptedWorld
+from devices.ndi.sim_server import SimServer
+from devices.ndi.simulator import SimConfig, TrackerCore, binary_reply, reply
+from devices.ndi.tracking import DeviceSample, format_bx_body, format_tx
+from devices.ndi.transport import ByteStream, SerialStream
+from server.frames import FrameGraph
+
+BUDGET_P99_MS = 2.0
+STEMS = tuple(romlib.SYNTHETIC_TOOLS)  # 6 tools
+
+
+def _samples() -> list[DeviceSample]:
+    return [
+        DeviceSample(i + 1, "valid", 0x31, 1234, (0.7071, 0.0, -0.7071, 0.0),
+                     (100.0 + i, -50.0, -1500.0), 0.25)
+        for i in range(6)
+    ]  # fmt: skip
+
+
+def _parse_time(wire: bytes, cmd: str, n: int) -> float:
+    """Median seconds for send + receive_data + next_event of one reply."""
+    times = []
+    for _ in range(n):
+        c = NdiConnection()
+        c.mode = st.Mode.TRACKING
+        c.send(Command(cmd, "0801"), 0.0)
+        t0 = time.perf_counter()
+        c.receive_data(wire)
+        ev = c.next_event()
+        times.append(time.perf_counter() - t0)
+        assert len(ev.tools) == 6  # type: ignore[union-attr]
+    return statistics.median(times)
+
+
+async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
+    world = ScriptedWorld()
+    core = TrackerCore(world, SimConfig(seed=1))
+    writes: list[float] = []
+    arrivals: list[float] = []
+
+    def on_write(data: bytes, t: float) -> None:
+        if data[:2] == b"\xc4\xa5":
+            writes.append(t)
+
+    server = SimServer(core, break_silence=0.1, clock=time.perf_counter, on_write=on_write)
+    server.start()
+    graph = FrameGraph(clock=time.perf_counter)
+
+    def on_frame(f: TrackingFrame) -> None:
+        for p in f.tools:
+            if p.T is not None:
+                graph.set("N", f"O_{p.name}", p.T, stamp=f.stamp, source="ndi")
+            else:
+                graph.remove("N", f"O_{p.name}")
+        arrivals.append(time.perf_counter())
+
+    async def opener() -> ByteStream:
+        return SerialStream(server.slave_path)
+
+    tools = [ToolConfig(s, romlib.synthetic_rom_path(s).read_bytes()) for s in STEMS]
+    driver = NdiDriver(opener, tools, on_frame, DriverOptions(rate_hz=60.0))
+    await driver.start()
+    t_end = time.perf_counter() + 15.0
+    while not arrivals and time.perf_counter() < t_end:
+        await asyncio.sleep(0.01)
+    first = len(arrivals)
+    await asyncio.sleep(seconds)
+    await driver.stop()
+    server.stop()
+    # one outstanding request: BX writes and frames pair up in order
+    w0 = len(writes) - len(arrivals)
+    lat = [a - w for a, w in zip(arrivals[first:], writes[w0 + first :], strict=False)]
+    counters = dict(driver.counters)
+    counters["frames_measured"] = len(lat)
+    return lat, counters
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    n = 2000 if args.quick else 20000
+    s = _samples()
+    bx = binary_reply(format_bx_body(s, 0, 0x0801))
+    tx = reply(format_tx(s, 0, 0x0801))
+    t_bx = _parse_time(bx, "BX", n)
+    t_tx = _parse_time(tx, "TX", n)
+    lat, counters = asyncio.run(_latency(5.0 if args.quick else 20.0))
+    ok_run = len(lat) > 10 and counters["resyncs"] == 0
+    lat_ms = sorted(x * 1e3 for x in lat) or [float("nan")]
+    p50 = float(np.percentile(lat_ms, 50))
+    p99 = float(np.percentile(lat_ms, 99))
+    print(f"{'figure':<42}{'value':>12}")
+    print(f"{'parse 6-tool BX reply (' + str(len(bx)) + ' B), median':<42}{t_bx * 1e6:>9.1f} us")
+    print(f"{'parse 6-tool TX reply (' + str(len(tx)) + ' B), median':<42}{t_tx * 1e6:>9.1f} us")
+    print(f"{'sim write -> frame graph, p50 (60 Hz, pty)':<42}{p50:>9.3f} ms")
+    print(f"{'sim write -> frame graph, p99':<42}{p99:>9.3f} ms")
+    print(f"{'sim write -> frame graph, max':<42}{lat_ms[-1]:>9.3f} ms")
+    print(f"{'frames measured':<42}{len(lat):>12}")
+    print(f"{'budget p99':<42}{BUDGET_P99_MS:>9.3f} ms")
+    result = {
+        "bench": "ndi_bench",
+        "ok": bool(ok_run and p99 < BUDGET_P99_MS),
+        "parse_bx_6_us": round(t_bx * 1e6, 2),
+        "parse_tx_6_us": round(t_tx * 1e6, 2),
+        "latency_p50_ms": round(p50, 4),
+        "latency_p99_ms": round(p99, 4),
+        "latency_max_ms": round(lat_ms[-1], 4),
+        "frames": len(lat),
+        "resyncs": counters["resyncs"],
+        "budget": BUDGET_P99_MS,
+        "ratio": round(p99 / BUDGET_P99_MS, 4),
+    }
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
