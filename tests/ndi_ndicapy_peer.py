@@ -71,4 +71,7 @@ def main(path: str, roms: list[str]) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    print(json.dumps(main(sys.argv[1], sys.argv[2:])))
+    if sys.argv[1] == "--probe-only":  # ndiProbe alone (its break/RESET path)
+        print(json.dumps({"probe": ndicapy.ndiProbe(sys.argv[2])}))
+    else:
+        print(json.dumps(main(sys.argv[1], sys.argv[2:])))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 
@@ -80,7 +81,8 @@ async def _rig(*, tcp: bool = False, tools: list[ToolConfig] | None = None, **op
             return await TcpStream.connect("127.0.0.1", server.tcp_port)
         return SerialStream(server.slave_path)
 
-    options = DriverOptions(rate_hz=100.0, timeout=0.3, retry_delay=0.1, **opts)  # type: ignore[arg-type]
+    settings: dict[str, object] = {"rate_hz": 100.0, "timeout": 0.3, "retry_delay": 0.1, **opts}
+    options = DriverOptions(**settings)  # type: ignore[arg-type]
     driver = NdiDriver(opener, tools or _tools(), frames.append, options, label="test")
     rig = Rig(core, server, driver, truth, frames)
     await driver.start()
@@ -106,6 +108,10 @@ async def test_driver_brings_up_and_tracks_over_the_pty(rig: Rig) -> None:
     f = rig.frames[-1]
     assert [p.status for p in f.tools] == ["ok", "ok", "ok", "missing"]
     assert f.frame_number is not None and f.frame_number > 0
+    numbers = [fr.frame_number for fr in rig.frames]
+    assert all(b is not None and a is not None and b > a for a, b in itertools.pairwise(numbers))
+    # polled at 100 Hz, measured at 60 Hz: repeats are not re-published with a newer stamp
+    assert rig.driver.counters["repeated_frames"] > 0
     p = f.tools[0]
     assert p.quaternion_xyzw is not None and abs(np.linalg.norm(p.quaternion_xyzw) - 1) < 1e-9
     await rig.driver.stop()
@@ -113,8 +119,8 @@ async def test_driver_brings_up_and_tracks_over_the_pty(rig: Rig) -> None:
     assert repr(rig.driver) == f"<NdiDriver test STOPPED frames={rig.driver.frames}>"
 
 
-async def test_driver_with_tx_replies() -> None:
-    r = await _rig(use_bx=False, reply_options=0x0801)
+async def test_driver_with_tx_replies_as_fast_as_the_device_answers() -> None:
+    r = await _rig(use_bx=False, reply_options=0x0801, rate_hz=0.0)
     try:
         await _until(lambda: len(r.frames) >= 5)
         r.check_frames_within_noise()

@@ -85,3 +85,22 @@ def test_ndicapy_drives_the_simulator_pty() -> None:
             angle = np.arccos(np.clip((np.trace(R.T @ T[:3, :3]) - 1) / 2, -1, 1))
             assert angle < 0.01, (reply, h)  # radians; noise is ~0.003 rad per axis
             assert 0 < err < 1.0  # mm RMS
+
+
+def test_ndicapy_probe_resets_a_tracker_left_at_another_rate() -> None:
+    """Its INIT at 9600 goes unheard; ndicapy flushes and breaks; the pty heuristic: RESET."""
+    core = TrackerCore(config=SimConfig(seed=1))
+    core.baud = 115200  # as a previous session left it
+    with SimServer(core, break_silence=0.3) as srv:
+        proc = subprocess.run(
+            [sys.executable, str(PEER), "--probe-only", srv.slave_path],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        breaks = srv.counters["breaks"]
+        dropped = srv.counters["wrong_baud_bytes"]
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == {"probe": 0}
+    assert dropped > 0 and breaks >= 1
+    assert core.baud == 9600

@@ -175,10 +175,13 @@ class NdiDriver:
             "device_errors": 0,
             "transport_errors": 0,
             "frames": 0,
+            "repeated_frames": 0,
+            "internal_errors": 0,
         }
         self._task: asyncio.Task[None] | None = None
         self._stopping = False
         self._last_frame_t: float | None = None
+        self._last_frame_number: int | None = None
 
     def __repr__(self) -> str:
         return f"<NdiDriver {self.label} {self.state.upper()} frames={self.frames}>"
@@ -247,6 +250,14 @@ class NdiDriver:
                     delay = min(delay * 2, self.opts.max_retry_delay)
             except asyncio.CancelledError:
                 raise
+            except Exception as e:  # a bug of ours must not end tracking for good
+                log.exception("%r: internal error", self)
+                self.counters["internal_errors"] += 1
+                self.counters["resyncs"] += 1
+                first = False
+                self._set_state("fault", f"internal error {type(e).__name__}: {e}")
+                await asyncio.sleep(delay)
+                delay = min(delay * 2, self.opts.max_retry_delay)
         if self.conn.mode.value == "tracking" and self._stream is not None:
             with contextlib.suppress(NdiError, OSError):
                 await self._request(Command("TSTOP"))
@@ -313,6 +324,7 @@ class NdiDriver:
             raise NdiProtocolError(f"expected RESET after the break, got {ev}", "unexpected")
 
     async def _bring_up(self) -> None:
+        self._last_frame_number = None
         for t in self.tools:
             t.handle, t.enabled, t.error = None, False, ""
         self._set_state(self.state, "break, waiting for RESET")
@@ -386,6 +398,13 @@ class NdiDriver:
                 await asyncio.sleep(0)
 
     def _publish(self, reply: TrackingReply, stamp: float) -> None:
+        fn = reply.frame_number
+        if fn is not None and fn == self._last_frame_number:
+            # polled faster than the camera measures: nothing new, and re-stamping the same
+            # measurement with a later host time would make it look fresher than it is
+            self.counters["repeated_frames"] += 1
+            return
+        self._last_frame_number = fn
         poses = []
         for t in self.tools:
             rec = reply.tool(t.handle) if t.handle is not None and t.enabled else None

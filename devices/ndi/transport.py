@@ -91,13 +91,20 @@ class SerialStream:
             view = view[n:]
 
     async def flush_input(self) -> None:
-        termios.tcflush(self._fd, termios.TCIFLUSH)
+        try:
+            termios.tcflush(self._fd, termios.TCIFLUSH)
+        except (termios.error, OSError) as e:
+            raise NdiTransportError(f"{self.port}: flush failed: {e}") from e
 
     async def send_break(self) -> None:
         """Host at 9600 8N1, flush both ways, then a break (spec §2.1)."""
         await self.set_baud(9600)
-        termios.tcflush(self._fd, termios.TCIOFLUSH)
-        await asyncio.get_running_loop().run_in_executor(None, termios.tcsendbreak, self._fd, 0)
+        try:
+            termios.tcflush(self._fd, termios.TCIOFLUSH)
+            loop = asyncio.get_running_loop()
+            await loop.run_in_executor(None, termios.tcsendbreak, self._fd, 0)
+        except (termios.error, OSError) as e:
+            raise NdiTransportError(f"{self.port}: break failed: {e}") from e
 
     async def set_baud(self, baud: int) -> None:
         try:
