@@ -224,3 +224,27 @@ async def test_vega_over_tcp_and_resync_by_reconnecting() -> None:
     finally:
         await r.driver.stop()
         r.server.stop()
+
+
+async def test_port_that_fails_to_open_is_retried() -> None:
+    truth = _truth()
+    core = TrackerCore(lambda tid, t: truth.get(tid), SimConfig(noise_rms_m=NOISE, seed=2))
+    frames: list[TrackingFrame] = []
+    attempts = 0
+    with SimServer(core, break_silence=0.1) as server:
+
+        async def opener() -> ByteStream:
+            nonlocal attempts
+            attempts += 1
+            if attempts < 3:  # e.g. the USB adapter is not plugged in yet
+                return SerialStream("/dev/ndi-does-not-exist")
+            return SerialStream(server.slave_path)
+
+        driver = NdiDriver(opener, _tools(), frames.append, DriverOptions(retry_delay=0.05))
+        await driver.start()
+        try:
+            await _until(lambda: driver.state == "fault" or len(frames) > 0)
+            await _until(lambda: len(frames) >= 3)
+            assert attempts == 3 and driver.counters["transport_errors"] == 2
+        finally:
+            await driver.stop()

@@ -19,7 +19,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -42,12 +42,11 @@ from devices.ndi.events import (
     PortStatus,
     Reset,
     TextReply,
-    Timeout,
     TrackingReply,
     Warning,
 )
 from devices.ndi.rom import pvwr_commands
-from devices.ndi.transport import ByteStream
+from devices.ndi.transport import ByteStream, NdiTransportError
 
 log = logging.getLogger(__name__)
 
@@ -228,10 +227,12 @@ class NdiDriver:
         delay = self.opts.retry_delay
         first = True
         while not self._stopping:
+            tracked = False
             try:
                 self._set_state("connecting" if first else "resyncing", self.detail)
                 await self._bring_up()
                 delay = self.opts.retry_delay
+                tracked = True
                 self._set_state("tracking", f"tracking {sum(t.enabled for t in self.tools)} tools")
                 await self._poll()
             except (NdiRemoteError, NdiLocalError) as e:
@@ -240,7 +241,9 @@ class NdiDriver:
                 self._count(e)
                 self.counters["resyncs"] += 1
                 first = False
-                failing = self.state in ("connecting", "resyncing", "fault")
+                if isinstance(e, NdiTransportError):
+                    await self._close()  # reopen the port (or socket) next time
+                failing = not tracked  # bring-up itself failed: back off before the next try
                 self._set_state(
                     "fault" if failing else "resyncing",
                     f"{type(e).__name__}: {e}; re-synchronising",
@@ -438,12 +441,4 @@ class NdiDriver:
             log.exception("%r: on_frame failed", self)
 
 
-__all__ = [
-    "DriverOptions",
-    "NdiDriver",
-    "Timeout",
-    "ToolConfig",
-    "ToolPose",
-    "TrackingFrame",
-    "field",
-]
+__all__ = ["DriverOptions", "NdiDriver", "ToolConfig", "ToolPose", "TrackingFrame"]
