@@ -60,7 +60,9 @@ class ClickerListener:
         self.callback_errors = 0
 
     def __repr__(self) -> str:
-        where = f"{self.address[0]}:{self.address[1]}" if self.address else "closed"
+        where = "closed"
+        if self.address is not None and self._transport is not None:
+            where = f"{self.address[0]}:{self.address[1]}"
         st = self.receiver.stats
         return (
             f"<ClickerListener {where} accepted={st.accepted} dropped={st.dropped_total} "

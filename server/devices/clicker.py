@@ -1,22 +1,254 @@
-"""Daemon adapter for the clicker device (placeholder until its device issue lands).
+"""Daemon adapter for the clicker: UDP listener -> ``clicker`` topic and ``ctx.on_event``.
 
-The device issue replaces this module: Config (the ``[devices.clicker]`` section of the config
-file, validated by pydantic) and ``make_service(config) -> DeviceService | None``.
+``[devices.clicker]`` in the config file::
+
+    mode = "real"                 # simulated | real | off
+    port = 7301                   # UDP; 0 = ephemeral (tests)
+    host = "0.0.0.0"              # bind address; default 127.0.0.1 simulated, 0.0.0.0 real
+    dead_zone = 0.1               # joystick, fraction of full scale
+    gain_mm_s = 5.0               # nudge speed at full deflection
+    long_press_s = 1.0
+    long_press_action = "confirm" # or "cancel"
+    lost_after_s = 1.0
+    [[devices.clicker.devices]]
+    id = 1
+    key_hex = "00112233445566778899aabbccddeeff"   # 16..64 bytes, the firmware's secrets.h
+
+Keys come from this file only, never from a datagram. In simulated mode the adapter also runs
+the clicker simulator over loopback as device ``sim_device_id`` with a key generated at start
+(configured devices are accepted too, so ``rams-sim clicker`` can talk to a simulated daemon).
+Each event is published on ``clicker`` and handed to ``ctx.on_event("clicker", payload)``.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+import asyncio
+import contextlib
+import secrets
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from server.devices.base import DeviceService
+from devices.clicker.codec import DropReason
+from devices.clicker.events import ClickerEvent, ClickerEvents, EventConfig
+from devices.clicker.listener import ClickerListener
+from devices.clicker.receiver import ClickerReceiver
+from devices.clicker.script import Script, ScriptError
+from devices.clicker.simulator import run_simulator
+from protocol import clicker as wire
+from server.devices.base import DeviceContext, DeviceService, DeviceStatus
+
+TOPIC = "clicker"
+
+
+class DeviceKey(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    id: int = Field(ge=wire.DEVICE_ID_MIN, le=wire.DEVICE_ID_MAX)
+    key_hex: str = Field(repr=False, description="the device key as hex, 16..64 bytes")
+
+    @field_validator("key_hex")
+    @classmethod
+    def _hex(cls, v: str) -> str:
+        try:
+            key = bytes.fromhex(v)
+        except ValueError:
+            raise ValueError("key_hex must be hexadecimal") from None
+        if not wire.KEY_MIN_BYTES <= len(key) <= wire.KEY_MAX_BYTES:
+            raise ValueError(
+                f"key must be {wire.KEY_MIN_BYTES}..{wire.KEY_MAX_BYTES} bytes, got {len(key)}"
+            )
+        return v
+
+    def key(self) -> bytes:
+        return bytes.fromhex(self.key_hex)
 
 
 class Config(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    mode: Literal["simulated", "off"] = "simulated"
+    mode: Literal["simulated", "real", "off"] = "simulated"
+    port: int = Field(default=wire.DEFAULT_PORT, ge=0, le=65535)
+    host: str | None = Field(default=None, description="bind address (default by mode)")
+    devices: list[DeviceKey] = Field(default_factory=list)
+    dead_zone: float = Field(default=0.1, ge=0.0, lt=1.0)
+    gain_mm_s: float = Field(default=5.0, ge=0.0, le=1000.0)
+    long_press_s: float = Field(default=1.0, gt=0.0, le=30.0)
+    long_press_action: Literal["confirm", "cancel"] = "confirm"
+    lost_after_s: float = Field(default=1.0, gt=0.0, le=60.0)
+    max_rate_hz: float = Field(default=250.0, gt=0.0, le=10_000.0)
+    sim_device_id: int = Field(default=1, ge=wire.DEVICE_ID_MIN, le=wire.DEVICE_ID_MAX)
+    sim_script: str = Field(
+        default="idle:1,loop", description="simulated mode: the simulator's gesture script"
+    )
+
+    @field_validator("sim_script")
+    @classmethod
+    def _script(cls, v: str) -> str:
+        try:
+            Script.parse(v)
+        except ScriptError as e:
+            raise ValueError(str(e)) from None
+        return v
+
+    @model_validator(mode="after")
+    def _devices(self) -> Config:
+        ids = [d.id for d in self.devices]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"devices: duplicate id in {ids}")
+        if self.mode == "real" and not self.devices:
+            raise ValueError("mode 'real' needs at least one [[devices.clicker.devices]] entry")
+        if self.mode == "simulated" and self.sim_device_id in ids:
+            raise ValueError(f"sim_device_id {self.sim_device_id} is also a configured device")
+        return self
+
+    def bind_host(self) -> str:
+        if self.host is not None:
+            return self.host
+        return "127.0.0.1" if self.mode == "simulated" else "0.0.0.0"
+
+    def event_config(self) -> EventConfig:
+        return EventConfig(
+            dead_zone=self.dead_zone,
+            gain_mm_s=self.gain_mm_s,
+            long_press_s=self.long_press_s,
+            long_press_action=self.long_press_action,
+            lost_after_s=self.lost_after_s,
+        )
+
+
+def event_payload(ev: ClickerEvent) -> dict[str, Any]:
+    """A ``clicker`` topic sample (``protocol.topics.ClickerMessage``) for one event."""
+    return {
+        "stamp": ev.stamp,
+        "device_id": ev.device_id,
+        "event": ev.kind.value,
+        "velocity_m_s": list(ev.velocity_m_s) if ev.velocity_m_s is not None else None,
+        "buttons": ev.buttons,
+        "battery": ev.battery,
+        "device_seq": ev.seq,
+    }
+
+
+class ClickerService(DeviceService):
+    name = "clicker"
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self._ctx: DeviceContext | None = None
+        self._listener: ClickerListener | None = None
+        self._sim_task: asyncio.Task[Any] | None = None
+        self._sim_stop = asyncio.Event()
+        self._state = "new"
+        self._fault = ""
+        self.events_sent = 0
+        self._rate_at: float | None = None
+        self._rate_count = 0
+        self._rate_hz = 0.0
+
+    def __repr__(self) -> str:
+        return f"<ClickerService {self.config.mode} {self._state} {self._listener!r}>"
+
+    @property
+    def listener(self) -> ClickerListener | None:
+        return self._listener
+
+    async def start(self, ctx: DeviceContext) -> None:
+        self._ctx = ctx
+        cfg = self.config
+        keys = {d.id: d.key() for d in cfg.devices}
+        sim_key = secrets.token_bytes(32) if cfg.mode == "simulated" else None
+        if sim_key is not None:
+            keys[cfg.sim_device_id] = sim_key
+        receiver = ClickerReceiver(keys, max_rate_hz=cfg.max_rate_hz, log=ctx.log)
+        events = ClickerEvents(cfg.event_config())
+        listener = ClickerListener(receiver, events, self._on_event, clock=ctx.clock, log=ctx.log)
+        host = cfg.bind_host()
+        try:
+            addr = await listener.start(host, cfg.port)
+        except OSError as e:
+            self._state = "fault"
+            self._fault = f"cannot listen on udp {host}:{cfg.port}: {e}"
+            ctx.log.error("clicker: %s", self._fault)
+            return
+        self._listener = listener
+        self._state = "listening"
+        ctx.log.info("clicker listening on udp %s:%d (%s)", addr[0], addr[1], cfg.mode)
+        if sim_key is not None:
+            target = "127.0.0.1" if addr[0] in ("0.0.0.0", "") else addr[0]
+            target = "::1" if target == "::" else target
+            self._sim_task = asyncio.create_task(
+                self._run_sim(target, addr[1], sim_key), name="clicker-sim"
+            )
+
+    async def _run_sim(self, host: str, port: int, key: bytes) -> None:
+        try:
+            await run_simulator(
+                host,
+                port,
+                device_id=self.config.sim_device_id,
+                key=key,
+                script=Script.parse(self.config.sim_script),
+                stop=self._sim_stop,
+            )
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            assert self._ctx is not None
+            self._ctx.log.exception("clicker simulator stopped on an error")
+
+    def _on_event(self, ev: ClickerEvent) -> None:
+        ctx = self._ctx
+        if ctx is None:
+            return
+        payload = event_payload(ev)
+        self.events_sent += 1
+        ctx.publish(TOPIC, payload)
+        if ctx.on_event is not None:
+            ctx.on_event(TOPIC, dict(payload))
+
+    async def stop(self) -> None:
+        self._sim_stop.set()
+        if self._sim_task is not None:
+            self._sim_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._sim_task
+            self._sim_task = None
+        if self._listener is not None:
+            await self._listener.stop()
+        if self._state != "fault":
+            self._state = "stopped"
+
+    def status(self) -> DeviceStatus:
+        lst = self._listener
+        if lst is None or self._state in ("stopped", "new", "fault"):
+            detail = self._fault if self._state == "fault" else ""
+            return DeviceStatus(self._state, ok=self._state != "fault", detail=detail)
+        now = self._ctx.clock() if self._ctx is not None else 0.0
+        stats = lst.receiver.stats
+        if self._rate_at is not None and now > self._rate_at:
+            self._rate_hz = (stats.accepted - self._rate_count) / (now - self._rate_at)
+        self._rate_at, self._rate_count = now, stats.accepted
+        counters: dict[str, int] = {"accepted": stats.accepted, "events": self.events_sent}
+        counters.update({f"dropped_{r.value}": stats.dropped[r.value] for r in DropReason})
+        counters["socket_errors"] = lst.socket_errors
+        where = f"udp {lst.address[0]}:{lst.address[1]}" if lst.address else "udp"
+        ev = lst.events
+        known = ev.devices()
+        lost = [d for d in known if ev.is_lost(d)]
+        if lost:
+            silent = ", ".join(
+                f"clicker {d} silent for {ev.silent_for(d, now) or 0.0:.1f} s" for d in lost
+            )
+            return DeviceStatus("lost", False, self._rate_hz, f"{silent}; {where}", counters)
+        if not known:
+            return DeviceStatus(
+                "waiting", True, self._rate_hz, f"no clicker heard yet on {where}", counters
+            )
+        return DeviceStatus(
+            "receiving", True, self._rate_hz, f"clickers {known} on {where}", counters
+        )
 
 
 def make_service(config: Config) -> DeviceService | None:
-    return None
+    if config.mode == "off":
+        return None
+    return ClickerService(config)
