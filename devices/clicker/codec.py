@@ -6,7 +6,6 @@ raises on input from the network: it returns a :class:`Drop` naming the reason.
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 from dataclasses import dataclass
 from enum import StrEnum
@@ -74,7 +73,7 @@ class ClickerEncodeError(ValueError):
 
 def compute_tag(key: bytes, body: bytes) -> bytes:
     """HMAC-SHA256(key, body) truncated to ``wire.TAG_SIZE`` bytes."""
-    return hmac.digest(key, body, hashlib.sha256)[: wire.TAG_SIZE]
+    return hmac.digest(key, body, "sha256")[: wire.TAG_SIZE]
 
 
 def check_key(key: bytes) -> None:
