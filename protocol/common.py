@@ -30,12 +30,15 @@ Vec3 = tuple[float, float, float]
 
 
 def _unit_quaternion(q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-    n = math.sqrt(sum(v * v for v in q))
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if n == 1.0:
+        return q
     if abs(n - 1.0) > QUAT_NORMALISE_TOL:
         raise ValueError(
             f"quaternion norm {n:.6g} is not 1 within {QUAT_NORMALISE_TOL} (order is [x, y, z, w])"
         )
-    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+    return (x / n, y / n, z / n, w / n)
 
 
 Quaternion = Annotated[

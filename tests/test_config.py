@@ -42,7 +42,7 @@ def test_not_toml_and_missing_file(tmp_path: Path) -> None:
 
 
 def test_listening_off_loopback_needs_a_token() -> None:
-    with pytest.raises(ConfigError, match="requires server.token"):
+    with pytest.raises(ConfigError, match=r"requires server\.token"):
         load_config(None, {"server.host": "0.0.0.0"})
     cfg = load_config(None, {"server.host": "0.0.0.0", "server.token": "x" * 32})
     assert cfg.server.token == "x" * 32

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import struct
@@ -151,24 +152,18 @@ def test_arbitrary_bytes_raise_only_protocol_errors(chunks: list[bytes]) -> None
             return
         for p in payloads:
             for enc in (Encoding.json, Encoding.msgpack):
-                try:
+                with contextlib.suppress(ProtocolError):
                     codec.decode_client(p, enc)
-                except ProtocolError:
-                    pass
 
 
 @settings(max_examples=200)
 @given(st.binary(max_size=256))
 def test_arbitrary_payloads_raise_only_protocol_errors(payload: bytes) -> None:
     for enc in (Encoding.json, Encoding.msgpack):
-        try:
+        with contextlib.suppress(ProtocolError):
             codec.decode_client(payload, enc)
-        except ProtocolError:
-            pass
-    try:
+    with contextlib.suppress(ProtocolError):
         codec.decode_hello(payload)
-    except ProtocolError:
-        pass
 
 
 # -- round trips of every message ----------------------------------------------------------------

@@ -1,0 +1,250 @@
+"""Protocol benchmark: codec cost and pose fan-out latency.
+
+1. encode + decode of a 10-tool ``tracking`` frame, JSON vs msgpack (the peer of each other);
+2. a 60 Hz ``hmd`` pose topic (head + 2 x 26 joints) fanned out by the daemon to 8 clients on
+   loopback (half JSON, half msgpack): publish-to-receipt latency p50/p99, from the publisher's
+   write to the frame's arrival at each subscriber's socket (the clients' own decoding is left
+   out: it is the client's cost, not the daemon's). Daemon, publisher and subscribers run in three
+   processes on the shared CLOCK_MONOTONIC. Budget: p99 < 2 ms.
+
+    python bench/protocol_bench.py [--quick] [--clients 8] [--seconds 20]
+
+The last line of stdout is one JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing as mp
+import os
+import re
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from clients.unity_stub.client import StubClient  # noqa: E402
+from clients.unity_stub.scenarios import scenario  # noqa: E402
+from protocol import codec  # noqa: E402
+from protocol.common import Pose  # noqa: E402
+from protocol.messages import Encoding  # noqa: E402
+from protocol.topics import TrackedTool, TrackingMessage  # noqa: E402
+
+BUDGET_P99_MS = 2.0
+
+
+def tracking_frame() -> TrackingMessage:
+    tools = [
+        TrackedTool(
+            name=f"tool{i}",
+            role="tool",
+            child_frame="O_tool",
+            visible=True,
+            pose=Pose(
+                position=(0.1 * i, -0.2, -1.5 - 0.01 * i),
+                orientation=(0.1, 0.2, 0.3, 0.9273618495495703),
+                frame="N",
+                stamp=1234.5,
+            ),
+            rms_error_m=0.00025,
+            status="ok",
+        )
+        for i in range(10)
+    ]
+    return TrackingMessage(seq=1, stamp=1234.5, frame_number=4711, tools=tools)
+
+
+def bench_codec(n: int) -> dict[str, dict[str, float]]:
+    msg = tracking_frame()
+    out: dict[str, dict[str, float]] = {}
+    for enc in (Encoding.json, Encoding.msgpack):
+        payload = codec.encode(msg, enc)
+        for _ in range(200):
+            codec.decode_server(codec.encode(msg, enc), enc)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            codec.encode(msg, enc)
+        t_enc = (time.perf_counter() - t0) / n
+        t0 = time.perf_counter()
+        for _ in range(n):
+            codec.decode_server(payload, enc)
+        t_dec = (time.perf_counter() - t0) / n
+        out[enc.value] = {
+            "bytes": len(payload),
+            "encode_us": t_enc * 1e6,
+            "decode_us": t_dec * 1e6,
+            "total_us": (t_enc + t_dec) * 1e6,
+        }
+    return out
+
+
+def start_daemon() -> tuple[subprocess.Popen[str], int]:
+    cmd = [
+        sys.executable, "-m", "server", "--port", "0", "--data-dir", "/tmp/ramsd-bench",
+        "--set", "devices.ndi.mode=off", "--set", "devices.iiwa.mode=off",
+        "--set", "devices.clicker.mode=off",
+    ]  # fmt: skip
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+    assert proc.stderr is not None
+    while True:
+        line = proc.stderr.readline()
+        if not line:
+            raise RuntimeError("daemon did not start")
+        m = re.search(r"listening .*port=(\d+)", line)
+        if m:
+            return proc, int(m.group(1))
+
+
+def publisher(port: int, seconds: float, ready, sent) -> None:  # type: ignore[no-untyped-def]
+    """Stream a 60 Hz operator; ``sent[i]`` = CLOCK_MONOTONIC just before sample i hit the socket.
+
+    Each sample's ``stamp`` is its index, so receivers can pair it with its send time.
+    """
+
+    async def run() -> None:
+        async with StubClient(port=port, name="bench-hmd", role="operator") as c:
+            assert c._writer is not None
+            frames = []
+            for i, msg in enumerate(scenario("reach-in", 60.0, seconds)):
+                msg["stamp"] = float(i)
+                payload = json.dumps(msg).encode()
+                frames.append(len(payload).to_bytes(4, "big") + payload)
+            ready.wait()
+            period = 1 / 60
+            t_start = time.monotonic()
+            for i, data in enumerate(frames[: len(sent)]):
+                sent[i] = time.monotonic()
+                c._writer.write(data)
+                await c._writer.drain()
+                await asyncio.sleep(max(0.0, t_start + (i + 1) * period - time.monotonic()))
+            await asyncio.sleep(0.3)
+
+    import uvloop
+
+    uvloop.run(run())
+
+
+async def subscribers(port: int, n: int, seconds: float, ready) -> list[tuple[int, float]]:  # type: ignore[no-untyped-def]
+    """n clients; each frame is timestamped on arrival, decoded only after the run."""
+    from protocol.framing import FrameDecoder
+
+    arrivals: list[list[tuple[float, bytes]]] = [[] for _ in range(n)]
+    loop = asyncio.get_running_loop()
+
+    class Tap(asyncio.Protocol):
+        def __init__(self, k: int) -> None:
+            self.k = k
+            self.dec = FrameDecoder(1 << 24)
+
+        def data_received(self, data: bytes) -> None:
+            now = time.monotonic()
+            for payload in self.dec.feed(data):
+                arrivals[self.k].append((now, payload))
+
+    taps = []
+    for i in range(n):
+        _, w = await asyncio.open_connection("127.0.0.1", port)
+        hello = {"type": "hello", "version": "1.3", "encodings": [("json", "msgpack")[i % 2]],
+                 "client": f"tap{i}", "role": "viewer"}  # fmt: skip
+        p = json.dumps(hello).encode()
+        w.write(len(p).to_bytes(4, "big") + p)
+        sub = {"type": "subscribe", "id": 1, "topic": "hmd"}
+        q = json.dumps(sub).encode() if i % 2 == 0 else __import__("msgpack").packb(sub)
+        w.write(len(q).to_bytes(4, "big") + q)
+        await w.drain()
+        sock = w.transport.get_extra_info("socket").dup()
+        w.transport.pause_reading()
+        transport, _ = await loop.create_connection(lambda k=i: Tap(k), sock=sock)
+        taps.append((w, transport))
+    await asyncio.sleep(0.2)
+    for a in arrivals:
+        a.clear()
+    ready.set()
+    await asyncio.sleep(seconds + 1.0)
+    for w, t in taps:
+        t.close()
+        w.close()
+    import msgpack
+
+    out: list[tuple[int, float]] = []
+    for i, a in enumerate(arrivals):
+        for now, payload in a:
+            msg = msgpack.unpackb(payload) if i % 2 else json.loads(payload)
+            if msg.get("type") == "hmd":
+                out.append((int(msg["stamp"]), now))
+    return out
+
+
+def pct(xs: list[float], p: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(p / 100 * len(xs)))]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--quick", action="store_true", help="short run (under 30 s)")
+    ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--seconds", type=float, default=None)
+    args = ap.parse_args()
+    seconds = args.seconds or (5.0 if args.quick else 20.0)
+
+    codec_figs = bench_codec(2000 if args.quick else 20000)
+    print("10-tool tracking frame, encode + decode")
+    print(f"  {'encoding':<9}{'bytes':>7}{'encode us':>11}{'decode us':>11}{'total us':>10}")
+    for enc, f in codec_figs.items():
+        figs = f"{f['encode_us']:>11.1f}{f['decode_us']:>11.1f}{f['total_us']:>10.1f}"
+        print(f"  {enc:<9}{f['bytes']:>7}{figs}")
+
+    proc, port = start_daemon()
+    try:
+        ready = mp.Event()
+        sent = mp.Array("d", int(seconds * 60), lock=False)
+        pub = mp.Process(target=publisher, args=(port, seconds, ready, sent))
+        pub.start()
+        import uvloop
+
+        got = uvloop.run(subscribers(port, args.clients, seconds, ready))
+        pub.join(timeout=30)
+        lat = [t - sent[i] for i, t in got if i < len(sent) and sent[i] > 0]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    expected = int(seconds * 60) * args.clients
+    p50, p99 = pct(lat, 50) * 1e3, pct(lat, 99) * 1e3
+    print(f"\n60 Hz hmd topic -> {args.clients} clients on loopback, {seconds:g} s")
+    print(f"  samples received {len(lat)} of ~{expected}")
+    print(f"  publish->receipt p50 {p50:.3f} ms   p99 {p99:.3f} ms   max {max(lat) * 1e3:.3f} ms")
+    print(f"  budget p99 < {BUDGET_P99_MS} ms")
+    ok = p99 < BUDGET_P99_MS and len(lat) >= 0.95 * expected
+    result = {
+        "bench": "protocol_bench",
+        "ok": ok,
+        "codec_json_us": round(codec_figs["json"]["total_us"], 2),
+        "codec_msgpack_us": round(codec_figs["msgpack"]["total_us"], 2),
+        "msgpack_vs_json": round(
+            codec_figs["msgpack"]["total_us"] / codec_figs["json"]["total_us"], 3
+        ),
+        "fanout_clients": args.clients,
+        "fanout_p50_ms": round(p50, 3),
+        "fanout_p99_ms": round(p99, 3),
+        "fanout_mean_ms": round(statistics.fmean(lat) * 1e3, 3),
+        "received": len(lat),
+        "expected": expected,
+        "budget": {"fanout_p99_ms": BUDGET_P99_MS},
+        "ratio": round(p99 / BUDGET_P99_MS, 3),
+    }
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
