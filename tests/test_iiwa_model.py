@@ -407,3 +407,16 @@ def test_shared_model_is_thread_safe(m: IiwaModel) -> None:
     for t in threads:
         t.join(timeout=60)
     assert not errors
+
+
+def test_plugs_into_simworld_fk() -> None:
+    from server.simworld import SimWorld
+
+    world = SimWorld.default()
+    world.fk = forward_kinematics
+    world.set_joint_positions(q_of(a2=90))
+    edges = {(p, c): T for p, c, T in world.truth_edges()}
+    np.testing.assert_allclose(edges[("robot_base", "flange")][:3, 3], [0.926, 0, 0.34], atol=1e-9)
+    T_N_flange = world.T_N_flange()
+    assert T_N_flange is not None
+    np.testing.assert_allclose(T_N_flange, world.T_N_robot_base @ forward_kinematics(q_of(a2=90)))
