@@ -311,6 +311,7 @@ def segment(c: M.Capsule) -> tuple[np.ndarray, np.ndarray]:
 def test_capsules_are_coal_capsules(m: IiwaModel) -> None:
     caps = m.capsules(np.zeros(7))
     assert len(caps) == 8
+    assert m.capsule_links == M.LINK_NAMES
     for obj in m.geom_model.geometryObjects:
         assert isinstance(obj.geometry, coal.Capsule)
     for c in caps:

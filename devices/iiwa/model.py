@@ -108,6 +108,10 @@ class IiwaModel:
             if isinstance(shape, coal.Cylinder):
                 # The URDF carries each capsule as a cylinder (see the URDF header).
                 obj.geometry = coal.Capsule(shape.radius, 2.0 * shape.halfLength)
+        # Name of the link frame each capsule is attached to, in the order of capsules().
+        self.capsule_links: tuple[str, ...] = tuple(
+            self.model.frames[obj.parentFrame].name for obj in self.geom_model.geometryObjects
+        )
         self.data: pin.Data = self.model.createData()
         self.geom_data: pin.GeometryData = pin.GeometryData(self.geom_model)
         self._flange_id = self.model.getFrameId(FLANGE_FRAME)
@@ -168,7 +172,7 @@ class IiwaModel:
     # --- collision --------------------------------------------------------------------------
 
     def capsules(self, q: ArrayLike) -> list[Capsule]:
-        """The 8 link capsules (link_0 .. link_7) placed in the base frame at q."""
+        """The 8 link capsules placed in the base frame at q, in the order of capsule_links."""
         qv = _joint_vector(q)
         out: list[Capsule] = []
         with self._lock:
