@@ -57,7 +57,7 @@ class Daemon:
         self.frames = FrameGraph(self.clock)
         self.hub = Hub(self.clock)
         self.simulated = self.config.simulated
-        self.world: SimWorld | None = SimWorld.default() if self.simulated else None
+        self.world: SimWorld | None = self._make_world() if self.simulated else None
         self.sessions: dict[str, ClientSession] = {}
         self.lease_holder: ClientSession | None = None
         self.devices: dict[str, DeviceService] = {}
@@ -76,6 +76,15 @@ class Daemon:
         return (
             f"<Daemon {self.config.server.host}:{self.port} {state} clients={len(self.sessions)}>"
         )
+
+    @staticmethod
+    def _make_world() -> SimWorld:
+        """The simulated world, with the iiwa's kinematics placing the instrument marker."""
+        from devices.iiwa.model import forward_kinematics
+
+        world = SimWorld.default()
+        world.fk = forward_kinematics
+        return world
 
     # -- life cycle ----------------------------------------------------------------------------
     async def start(self) -> None:

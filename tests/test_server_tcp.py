@@ -463,3 +463,29 @@ def test_graceful_shutdown_on_sigterm(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+async def test_simulated_hmd_marker_follows_the_streamed_head(make_daemon: MakeDaemon) -> None:
+    """The tracker's view of the headset marker is driven by the stub's head poses."""
+    import numpy as np
+
+    from server import transforms as tf
+
+    d = await make_daemon(**{"devices.clicker.mode": "simulated"})
+    assert d.world is not None and d.world.fk is not None
+    tool = d.world.marker_pose("tool")  # the instrument follows the simulated joints
+    assert tool is not None
+    np.testing.assert_allclose(
+        tool,
+        d.world.T_N_robot_base @ d.world.fk(d.world.q) @ d.world.T_flange_O_tool,
+        atol=1e-12,
+    )
+    async with StubClient(port=d.port, role="operator") as op:
+        msg = list(scenario("reach-in", rate_hz=60, duration_s=0.5))[-1]
+        await op.send(msg)
+        await op.ping()
+    head = tf.from_pos_quat(msg["head"]["position"], msg["head"]["orientation"])
+    want = d.world.T_N_W @ head @ d.world.T_H_O_holo
+    got = d.world.marker_pose("hmd")
+    assert got is not None
+    np.testing.assert_allclose(got, want, atol=1e-9)
