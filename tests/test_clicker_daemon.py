@@ -306,3 +306,30 @@ async def test_flood_leaves_daemon_responsive(daemon: Daemon) -> None:
         t = time.perf_counter()
         await c.ping(timeout=5.0)
         assert time.perf_counter() - t < 0.050
+
+
+async def test_simulated_default_port_busy_falls_back_to_a_free_port(tmp_path: Path) -> None:
+    blocker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    with contextlib.suppress(OSError):  # if someone else holds it, it is busy all the same
+        blocker.bind(("127.0.0.1", 7301))
+    published: list[dict[str, Any]] = []
+    ctx = DeviceContext(
+        frames=FrameGraph(time.monotonic),
+        publish=lambda topic, data: published.append(data),
+        world=None,
+        log=logging.getLogger("test.clicker"),
+        data_dir=str(tmp_path),
+    )
+    svc = adapter.ClickerService(adapter.Config())  # all defaults: simulated, port 7301
+    try:
+        await svc.start(ctx)
+        assert svc.listener is not None and svc.listener.address is not None
+        assert svc.listener.address[1] != 7301
+        deadline = time.monotonic() + 5.0
+        while not published and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        assert published[0]["event"] == "found"
+        assert svc.status().state == "receiving"
+    finally:
+        await svc.stop()
+        blocker.close()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import secrets
 from typing import Any, Literal
 
@@ -163,7 +164,7 @@ class ClickerService(DeviceService):
         listener = ClickerListener(receiver, events, self._on_event, clock=ctx.clock, log=ctx.log)
         host = cfg.bind_host()
         try:
-            addr = await listener.start(host, cfg.port)
+            addr = await self._bind(listener, host, ctx.log)
         except OSError as e:
             self._state = "fault"
             self._fault = f"cannot listen on udp {host}:{cfg.port}: {e}"
@@ -178,6 +179,22 @@ class ClickerService(DeviceService):
             self._sim_task = asyncio.create_task(
                 self._run_sim(target, addr[1], sim_key), name="clicker-sim"
             )
+
+    async def _bind(
+        self, listener: ClickerListener, host: str, log: logging.Logger
+    ) -> tuple[str, int]:
+        cfg = self.config
+        try:
+            return await listener.start(host, cfg.port)
+        except OSError as e:
+            # A simulated clicker talks over loopback only: when the default port is taken (a
+            # second simulated daemon, a test run), any free port will do. Real mode: a fault.
+            if cfg.mode != "simulated" or "port" in cfg.model_fields_set:
+                raise
+            log.warning(
+                "clicker: udp %s:%d busy (%s); simulating on a free port", host, cfg.port, e
+            )
+            return await listener.start(host, 0)
 
     async def _run_sim(self, host: str, port: int, key: bytes) -> None:
         try:
