@@ -163,10 +163,11 @@ async def test_adapter_publishes_valid_samples_and_hands_events_on(tmp_path: Pat
         assert svc.status().state == "waiting"
         assert svc.listener is not None and svc.listener.address is not None
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.sendto(dg(1, buttons=1), svc.listener.address)
-            await asyncio.sleep(0.1)
+            s.sendto(dg(1), svc.listener.address)
             s.sendto(dg(2, buttons=1), svc.listener.address)
-            s.sendto(dg(3, jx=-32767), svc.listener.address)
+            await asyncio.sleep(0.1)
+            s.sendto(dg(3, buttons=1), svc.listener.address)
+            s.sendto(dg(4, jx=-32767), svc.listener.address)
             deadline = time.monotonic() + 5.0
             while len(handed) < 3 and time.monotonic() < deadline:
                 await asyncio.sleep(0.01)
@@ -299,8 +300,9 @@ async def test_flood_leaves_daemon_responsive(daemon: Daemon) -> None:
                 break
         assert got > 0
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.sendto(dg(10**8, buttons=1), ("127.0.0.1", port))
-            s.sendto(dg(10**8 + 1), ("127.0.0.1", port))
+            s.sendto(dg(10**8), ("127.0.0.1", port))
+            s.sendto(dg(10**8 + 1, buttons=1), ("127.0.0.1", port))
+            s.sendto(dg(10**8 + 2), ("127.0.0.1", port))
             while (m := await next_event(sub))["event"] != "select_target":
                 pass
         t = time.perf_counter()

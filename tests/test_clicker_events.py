@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from devices.clicker.codec import ClickerSample
 from devices.clicker.events import ClickerEvent, ClickerEvents, EventConfig, EventKind
@@ -76,8 +80,24 @@ def test_long_press_needs_a_datagram_not_only_time() -> None:
 def test_release_seen_after_threshold_fires_action() -> None:
     m = ClickerEvents(EventConfig(long_press_s=0.5))
     f = Feed(m)
-    f(0.0, buttons=1)
+    f(0.0)
+    f(0.1, buttons=1)
     assert kinds(f(0.8)) == [K.CONFIRM]
+
+
+def test_button_already_down_when_found_is_ignored_until_released() -> None:
+    m = ClickerEvents(EventConfig(long_press_s=0.5, lost_after_s=1.0))
+    f = Feed(m)
+    assert kinds(f(0.0, buttons=1)) == [K.FOUND]
+    assert f(0.6, buttons=1) == []  # held 0.6 s, but we never saw it start
+    assert f(0.7) == []  # release: no select either
+    f(0.8, buttons=1)
+    assert kinds(f(0.9)) == [K.SELECT_TARGET]  # a fresh click counts
+    f(1.0, buttons=1)  # press, then silence: lost, press abandoned
+    assert kinds(m.handle_timer(2.0)) == [K.LOST]
+    assert kinds(f(2.1, buttons=1)) == [K.FOUND]  # back, still held
+    assert f(2.7, buttons=1) == []  # no confirm from a press that started before the loss
+    assert f(2.8) == []
 
 
 def test_nudge_proportional_with_dead_zone_and_mm_to_m() -> None:
@@ -169,3 +189,49 @@ def test_script_drives_expected_event_sequence() -> None:
     assert seen.count(K.SELECT_TARGET) == 1
     assert seen.count(K.CONFIRM) == 1
     assert seen.count(K.NUDGE) > 10
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(0.0, 1.5),  # time step
+            st.booleans(),  # button
+            st.integers(-32767, 32767),
+            st.integers(-32767, 32767),
+            st.booleans(),  # a timer tick before the sample
+        ),
+        max_size=60,
+    )
+)
+def test_invariants_under_arbitrary_streams(
+    steps: list[tuple[float, bool, int, int, bool]],
+) -> None:
+    cfg = EventConfig(dead_zone=0.2, gain_mm_s=6.0, long_press_s=0.5, lost_after_s=1.0)
+    m = ClickerEvents(cfg)
+    f = Feed(m)
+    now, presses, pressed, out = 0.0, 0, False, []
+    for dt, button, jx, jy, tick in steps:
+        now += dt
+        if tick:
+            out += m.handle_timer(now)
+        if button and not pressed:
+            presses += 1
+        pressed = button
+        evs = f(now, 1 if button else 0, jx, jy)
+        out += evs
+        for e in evs:
+            assert e.stamp == now
+            if e.kind is K.NUDGE:
+                assert e.velocity_m_s is not None
+                assert (e.velocity_m_s[0] ** 2 + e.velocity_m_s[1] ** 2) ** 0.5 <= 0.006 + 1e-12
+            else:
+                assert e.velocity_m_s is None
+        timer = m.get_timer()
+        assert timer is None or timer > now - 1e-9 or m.is_lost(1)
+    decided = [e for e in out if e.kind in (K.SELECT_TARGET, K.CONFIRM)]
+    assert len(decided) <= presses  # at most one decision per press
+    assert all(e.kind is not K.CANCEL for e in out)
+    ks = [e.kind for e in out if e.kind in (K.LOST, K.FOUND)]
+    assert all(a != b for a, b in itertools.pairwise(ks))  # lost and found alternate
+    assert not ks or ks[0] is K.FOUND

@@ -15,6 +15,7 @@
 #include "secrets.h"  // from secrets.h.example
 
 static const int PIN_X = A0, PIN_Y = A1, PIN_BUTTON = 2;
+static const uint16_t LOCAL_PORT = 7302;
 static const uint32_t PERIOD_MS = 20, MIN_GAP_MS = 5, DEBOUNCE_MS = 20, WIFI_RETRY_MS = 5000;
 static const int32_t HALF_RANGE = 1900, DEAD_COUNTS = 12;  // 12-bit ADC counts
 
@@ -27,7 +28,7 @@ static int32_t centre_x, centre_y;
 static uint32_t seq_block, seq_low = 0x10000;  // forces a new block at the first send
 static bool button = false, raw_button = false;
 static uint32_t raw_changed_at = 0, last_sent_at = 0, last_wifi_try = 0;
-static clicker_state_t last = {0};
+static clicker_state_t last = {};
 
 // The daemon drops any seq not above the last it accepted, also across our reboots: the upper
 // 16 bits are a block counter kept in flash and bumped at boot and every 65536 datagrams.
@@ -51,7 +52,7 @@ static void wifi_keepalive() {
   uint32_t now = millis();
   if (last_wifi_try != 0 && now - last_wifi_try < WIFI_RETRY_MS) return;
   last_wifi_try = now;
-  if (WiFi.begin(WIFI_SSID, WIFI_PASS) == WL_CONNECTED) udp.begin(0);
+  if (WiFi.begin(WIFI_SSID, WIFI_PASS) == WL_CONNECTED) udp.begin(LOCAL_PORT);
 }
 
 void setup() {
@@ -72,7 +73,7 @@ void loop() {
   }
   if (now - raw_changed_at >= DEBOUNCE_MS) button = raw_button;
 
-  clicker_state_t st = {0};
+  clicker_state_t st = {};
   st.device_id = DEVICE_ID;
   st.time_ms = now;
   st.buttons = button ? CLICKER_BUTTON_PRESS : 0;

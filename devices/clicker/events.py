@@ -10,6 +10,8 @@ is the next deadline (or None). Per device:
   ``long_press_s`` after it went down; fired once per press, on a datagram (evidence that the
   button is still down), never by a timer alone. A release seen after the threshold without an
   earlier firing (datagrams lost during the hold) fires it at release.
+- A button already down when a device is found (first heard, or back after lost) is ignored
+  until it is released: a press only ever counts from its start.
 - **nudge**: the joystick is deflected beyond ``dead_zone`` (radial, fraction of full scale).
   ``velocity_m_s = gain * d / max(1, |d|)`` with ``d`` the deflection in [-1, 1]^2 and the gain
   converted from mm/s to m/s here, once: proportional, and ``gain_mm_s`` is the top speed. One
@@ -81,6 +83,7 @@ class _Device:
     pressed_at: float = 0.0
     long_fired: bool = False
     nudging: bool = False
+    armed: bool = True  # False: the button was already down when found; wait for a release
 
 
 class ClickerEvents:
@@ -136,18 +139,20 @@ class ClickerEvents:
         def ev(kind: EventKind, velocity: tuple[float, float] | None = None) -> ClickerEvent:
             return ClickerEvent(kind, dev, now, sample.seq, sample.buttons, battery, velocity)
 
-        if st is None:
-            st = self._devices[dev] = _Device(last_at=now)
-            out.append(ev(EventKind.FOUND))
-        elif st.lost:
+        if st is None or st.lost:
+            if st is None:
+                st = self._devices[dev] = _Device(last_at=now)
             st.lost = False
+            st.armed = not sample.pressed
             out.append(ev(EventKind.FOUND))
         st.last_at = now
         st.buttons = sample.buttons
         st.battery = battery
 
         cfg = self.config
-        if sample.pressed:
+        if not st.armed:
+            st.armed = not sample.pressed
+        elif sample.pressed:
             if not st.pressed:
                 st.pressed, st.pressed_at, st.long_fired = True, now, False
             elif not st.long_fired and now - st.pressed_at >= cfg.long_press_s:
