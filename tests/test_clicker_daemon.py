@@ -21,7 +21,7 @@ from clients.unity_stub.client import StubClient
 from devices.clicker.codec import ClickerSample, encode
 from protocol.topics import TOPICS, ClickerMessage
 from server.app import Daemon
-from server.config import DaemonConfig, DevicesConfig, ServerConfig
+from server.config import ConfigError, DaemonConfig, DevicesConfig, ServerConfig, load_config
 from server.devices import clicker as adapter
 from server.devices.base import DeviceContext
 from server.frames import FrameGraph
@@ -335,3 +335,30 @@ async def test_simulated_default_port_busy_falls_back_to_a_free_port(tmp_path: P
     finally:
         await svc.stop()
         blocker.close()
+
+
+def test_config_file_section(tmp_path: Path) -> None:
+    """The ``[devices.clicker]`` section as the adapter's docstring shows it, through the
+    daemon's TOML loader; a bad key is an error naming it."""
+    toml = tmp_path / "ramsd.toml"
+    toml.write_text(
+        "[devices.clicker]\n"
+        'mode = "real"\n'
+        "port = 7301\n"
+        'host = "0.0.0.0"\n'
+        "gain_mm_s = 3.0\n"
+        'long_press_action = "cancel"\n'
+        "[[devices.clicker.devices]]\n"
+        "id = 1\n"
+        'key_hex = "00112233445566778899aabbccddeeff"\n'
+        "[[devices.clicker.devices]]\n"
+        "id = 2\n"
+        f'key_hex = "{KEY_HEX}"\n'
+    )
+    cfg = load_config(str(toml)).devices.clicker
+    assert cfg.mode == "real" and cfg.gain_mm_s == 3.0
+    assert [d.id for d in cfg.devices] == [1, 2]
+    assert cfg.devices[1].key() == KEY
+    toml.write_text('[devices.clicker]\nmode = "real"\n')
+    with pytest.raises(ConfigError, match="clicker"):
+        load_config(str(toml))
