@@ -21,10 +21,23 @@ from protocol.topics import TOPICS, TopicSample
 
 
 class Outbox:
-    """One client's outgoing frames. Synchronous puts; the session's writer awaits ``get``."""
+    """One client's outgoing frames. Synchronous puts; the session's writer awaits ``get``.
 
-    def __init__(self, limit: int, clock: Callable[[], float] = time.monotonic) -> None:
+    With a ``transport``, a frame goes straight to it when nothing is queued and the transport's
+    buffer is below ``high_water`` (the common case: no task switch per sample); otherwise it
+    waits in the queues, where latest-only samples replace each other.
+    """
+
+    def __init__(
+        self,
+        limit: int,
+        clock: Callable[[], float] = time.monotonic,
+        transport: asyncio.WriteTransport | None = None,
+        high_water: int = 0,
+    ) -> None:
         self.limit = limit
+        self._transport = transport
+        self._high_water = high_water
         self.hard_limit = 4 * limit
         self._clock = clock
         self._latest: dict[str, bytes] = {}
@@ -34,8 +47,21 @@ class Outbox:
         self.overwritten = 0  # latest samples replaced before they were sent
         self.closed = False
 
+    def _write_through(self, data: bytes) -> bool:
+        t = self._transport
+        if (
+            t is None
+            or self._latest
+            or self._reliable
+            or t.is_closing()
+            or t.get_write_buffer_size() >= self._high_water
+        ):
+            return False
+        t.write(data)
+        return True
+
     def put_latest(self, key: str, data: bytes) -> None:
-        if self.closed:
+        if self.closed or self._write_through(data):
             return
         if key in self._latest:
             self.overwritten += 1
@@ -44,7 +70,7 @@ class Outbox:
 
     def put_reliable(self, data: bytes) -> bool:
         """Queue a frame; False if the hard limit is exceeded (the session must close)."""
-        if self.closed:
+        if self.closed or self._write_through(data):
             return True
         self._reliable.append(data)
         if len(self._reliable) > self.limit and self.over_since is None:

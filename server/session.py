@@ -80,7 +80,12 @@ class ClientSession:
         self.address = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
         cfg = daemon.config.server
         self.decoder = FrameDecoder(cfg.max_frame_bytes)
-        self.outbox = Outbox(cfg.reliable_queue_limit, daemon.clock)
+        self.outbox = Outbox(
+            cfg.reliable_queue_limit,
+            daemon.clock,
+            transport=writer.transport,
+            high_water=cfg.write_buffer_bytes,
+        )
         self.client = "?"
         self.role = Role.viewer
         self.encoding = Encoding.json
