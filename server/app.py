@@ -16,6 +16,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from protocol.errors import ErrorCode, ProtocolError
 from protocol.messages import HmdPose, LeaseState
 from protocol.topics import (
     TOPICS,
@@ -277,8 +278,6 @@ class Daemon:
 
     def on_hmd_pose(self, s: ClientSession, msg: HmdPose) -> None:
         if msg.head.frame != "W":
-            from protocol.errors import ErrorCode, ProtocolError
-
             raise ProtocolError(
                 ErrorCode.invalid_pose, f"head pose must be in frame 'W', not {msg.head.frame!r}"
             )

@@ -42,7 +42,7 @@ from protocol.messages import (
     Unsubscribed,
     Welcome,
 )
-from protocol.topics import TOPICS, FrameSample, FramesMessage, HmdMessage
+from protocol.topics import TOPICS, FramesMessage, HmdMessage
 from protocol.version import VERSION, negotiate
 from server import transforms as tf
 from server.hub import Outbox, Subscription
@@ -170,7 +170,7 @@ class ClientSession:
             return None
         self.client = hello.client
         self.role = hello.role
-        self.encoding = next(e for e in hello.encodings)  # both encodings are supported
+        self.encoding = hello.encodings[0]  # the client's preference; both are supported
         if self.role == Role.operator and self.daemon.lease_holder is None:
             self.daemon.grant_lease(self, forced=False)
         welcome = Welcome(
@@ -363,7 +363,7 @@ class ClientSession:
             case TakeLease(id=rid, force=force):
                 holder = self.daemon.lease_holder
                 if holder is not None and holder is not self and not force:
-                    raise _lease_held(holder, rid)
+                    raise _lease_held(holder)
                 if holder is not self:
                     self.daemon.grant_lease(self, forced=force)
                 self.send(LeaseState(reply_to=rid, held=True, holder=self.client))
@@ -381,7 +381,7 @@ class ClientSession:
             case HmdPose():
                 if not self.has_lease:
                     holder = self.daemon.lease_holder
-                    raise _lease_held(holder, None)
+                    raise _lease_held(holder)
                 self.daemon.on_hmd_pose(self, msg)
             case Bye(reason=reason):
                 self._closing = True
@@ -452,7 +452,7 @@ class ClientSession:
         )
 
 
-def _lease_held(holder: ClientSession | None, rid: int | None) -> ProtocolError:
+def _lease_held(holder: ClientSession | None) -> ProtocolError:
     who = f"{holder.client!r} ({holder.session_id})" if holder else "nobody"
     return ProtocolError(
         ErrorCode.lease_held,
@@ -477,4 +477,4 @@ def _request_id(payload: bytes, encoding: Encoding) -> int | None:
     return rid if isinstance(rid, int) and not isinstance(rid, bool) and 0 <= rid <= 2**53 else None
 
 
-__all__ = ["ClientSession", "FrameSample", "matrix_of", "pose_of"]
+__all__ = ["ClientSession", "matrix_of", "pose_of"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import socket
 import struct
 from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
@@ -46,8 +47,14 @@ class RawPeer:
         self.encoding = "json"
 
     @classmethod
-    async def open(cls, port: int) -> RawPeer:
-        r, w = await asyncio.open_connection("127.0.0.1", port)
+    async def open(cls, port: int, rcvbuf: int | None = None) -> RawPeer:
+        """Connect; ``rcvbuf`` shrinks the kernel receive buffer (a slow reader's window)."""
+        sock = socket.socket()
+        if rcvbuf is not None:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        sock.connect(("127.0.0.1", port))
+        sock.setblocking(False)
+        r, w = await asyncio.open_connection(sock=sock)
         return cls(r, w)
 
     async def write(self, data: bytes) -> None:

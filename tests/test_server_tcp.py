@@ -299,12 +299,7 @@ async def test_sim_topic_exposes_ground_truth(make_daemon: MakeDaemon) -> None:
 async def test_slow_client_does_not_delay_a_fast_one(make_daemon: MakeDaemon) -> None:
     """A viewer that never reads gets no backlog; the fast one keeps receiving promptly."""
     d = await make_daemon()
-    slow_sock = socket.socket()
-    slow_sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    slow_sock.connect(("127.0.0.1", d.port))
-    slow_sock.setblocking(False)
-    r, w = await asyncio.open_connection(sock=slow_sock)
-    slow = RawPeer(r, w)
+    slow = await RawPeer.open(d.port, rcvbuf=4096)
     await slow.hello(client="slow")
     await slow.send({"type": "subscribe", "id": 1, "topic": "hmd"})
     async with (
@@ -348,12 +343,7 @@ async def test_client_over_its_reliable_bound_is_disconnected(make_daemon: MakeD
             "server.write_buffer_bytes": 4096,
         }
     )
-    sock = socket.socket()
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    sock.connect(("127.0.0.1", d.port))
-    sock.setblocking(False)
-    r, w = await asyncio.open_connection(sock=sock)
-    p = RawPeer(r, w)
+    p = await RawPeer.open(d.port, rcvbuf=4096)
     await p.hello(client="hog")
     ping = json.dumps({"type": "ping", "id": 1}).encode()
     batch = (struct.pack(">I", len(ping)) + ping) * 2000

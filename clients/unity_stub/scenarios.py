@@ -15,20 +15,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from clients.unity_stub.unity import Quat, Vec3, quat_axis_angle, quat_mul, rotate
+from protocol.common import HAND_JOINTS
 
-JOINTS = (
-    "palm",
-    "wrist",
-    "thumb_metacarpal",
-    "thumb_proximal",
-    "thumb_distal",
-    "thumb_tip",
-    *(
-        f"{finger}_{bone}"
-        for finger in ("index", "middle", "ring", "little")
-        for bone in ("metacarpal", "proximal", "intermediate", "distal", "tip")
-    ),
-)
+JOINTS = HAND_JOINTS  # the 26 OpenXR joint names, palm first
 assert len(JOINTS) == 26
 
 # Hand model in the wrist frame (OpenXR joint convention: +Z backward along the bone, i.e. the
