@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import random
+import re
 import shutil
 import subprocess
 from collections.abc import Iterator
@@ -18,8 +19,6 @@ from protocol import clicker as wire
 
 FW = Path(__file__).resolve().parent.parent / "clients" / "clicker_fw"
 GCC = shutil.which("gcc")
-
-pytestmark = pytest.mark.skipif(GCC is None, reason="gcc not found on PATH: cannot build C codec")
 
 
 class CHost:
@@ -44,6 +43,8 @@ class CHost:
 
 @pytest.fixture(scope="module")
 def c(tmp_path_factory: pytest.TempPathFactory) -> Iterator[CHost]:
+    if GCC is None:
+        pytest.skip("gcc not found on PATH: cannot build the C codec")
     out = tmp_path_factory.mktemp("clicker_c") / "clicker_host"
     cmd = [
         str(GCC),
@@ -209,3 +210,26 @@ def test_joystick_adc_mapping(c: CHost) -> None:
         assert int(c.ask(f"joy {raw} {centre} {half} {dead}")) == joy_reference(
             raw, centre, half, dead
         )
+
+
+def test_c_header_repeats_the_protocol_constants() -> None:
+    """clicker_packet.h restates protocol/clicker.py (the one source of truth): same values."""
+    text = (FW / "clicker_packet.h").read_text()
+    defs = {
+        m.group(1): m.group(2)
+        for m in re.finditer(r"^#define (CLICKER_\w+) (0x[0-9A-Fa-f]+|\d+)\b", text, re.M)
+    }
+    got = {k: int(v, 0) for k, v in defs.items()}
+    magic = bytes(got[f"CLICKER_MAGIC_{i}"] for i in range(4))
+    assert magic == wire.MAGIC
+    assert got["CLICKER_VERSION"] == wire.VERSION
+    assert got["CLICKER_BODY_SIZE"] == wire.BODY_SIZE
+    assert got["CLICKER_TAG_SIZE"] == wire.TAG_SIZE
+    assert got["CLICKER_DEFAULT_PORT"] == wire.DEFAULT_PORT
+    assert got["CLICKER_BUTTON_PRESS"] == wire.BUTTON_PRESS
+    assert got["CLICKER_JOY_FULL_SCALE"] == wire.JOYSTICK_FULL_SCALE
+    assert got["CLICKER_BATTERY_UNKNOWN"] == wire.BATTERY_UNKNOWN
+    assert (got["CLICKER_KEY_MIN"], got["CLICKER_KEY_MAX"]) == (
+        wire.KEY_MIN_BYTES,
+        wire.KEY_MAX_BYTES,
+    )
