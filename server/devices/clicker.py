@@ -247,6 +247,7 @@ class ClickerService(DeviceService):
         counters: dict[str, int] = {"accepted": stats.accepted, "events": self.events_sent}
         counters.update({f"dropped_{r.value}": stats.dropped[r.value] for r in DropReason})
         counters["socket_errors"] = lst.socket_errors
+        counters["handler_errors"] = lst.callback_errors
         where = f"udp {lst.address[0]}:{lst.address[1]}" if lst.address else "udp"
         ev = lst.events
         known = ev.devices()
