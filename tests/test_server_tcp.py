@@ -299,12 +299,7 @@ async def test_sim_topic_exposes_ground_truth(make_daemon: MakeDaemon) -> None:
 async def test_slow_client_does_not_delay_a_fast_one(make_daemon: MakeDaemon) -> None:
     """A viewer that never reads gets no backlog; the fast one keeps receiving promptly."""
     d = await make_daemon()
-    slow_sock = socket.socket()
-    slow_sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    slow_sock.connect(("127.0.0.1", d.port))
-    slow_sock.setblocking(False)
-    r, w = await asyncio.open_connection(sock=slow_sock)
-    slow = RawPeer(r, w)
+    slow = await RawPeer.open(d.port, rcvbuf=4096)
     await slow.hello(client="slow")
     await slow.send({"type": "subscribe", "id": 1, "topic": "hmd"})
     async with (
@@ -348,12 +343,7 @@ async def test_client_over_its_reliable_bound_is_disconnected(make_daemon: MakeD
             "server.write_buffer_bytes": 4096,
         }
     )
-    sock = socket.socket()
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-    sock.connect(("127.0.0.1", d.port))
-    sock.setblocking(False)
-    r, w = await asyncio.open_connection(sock=sock)
-    p = RawPeer(r, w)
+    p = await RawPeer.open(d.port, rcvbuf=4096)
     await p.hello(client="hog")
     ping = json.dumps({"type": "ping", "id": 1}).encode()
     batch = (struct.pack(">I", len(ping)) + ping) * 2000
@@ -463,3 +453,29 @@ def test_graceful_shutdown_on_sigterm(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+async def test_simulated_hmd_marker_follows_the_streamed_head(make_daemon: MakeDaemon) -> None:
+    """The tracker's view of the headset marker is driven by the stub's head poses."""
+    import numpy as np
+
+    from server import transforms as tf
+
+    d = await make_daemon(**{"devices.clicker.mode": "simulated"})
+    assert d.world is not None and d.world.fk is not None
+    tool = d.world.marker_pose("tool")  # the instrument follows the simulated joints
+    assert tool is not None
+    np.testing.assert_allclose(
+        tool,
+        d.world.T_N_robot_base @ d.world.fk(d.world.q) @ d.world.T_flange_O_tool,
+        atol=1e-12,
+    )
+    async with StubClient(port=d.port, role="operator") as op:
+        msg = list(scenario("reach-in", rate_hz=60, duration_s=0.5))[-1]
+        await op.send(msg)
+        await op.ping()
+    head = tf.from_pos_quat(msg["head"]["position"], msg["head"]["orientation"])
+    want = d.world.T_N_W @ head @ d.world.T_H_O_holo
+    got = d.world.marker_pose("hmd")
+    assert got is not None
+    np.testing.assert_allclose(got, want, atol=1e-9)
