@@ -81,7 +81,13 @@ async def _rig(*, tcp: bool = False, tools: list[ToolConfig] | None = None, **op
             return await TcpStream.connect("127.0.0.1", server.tcp_port)
         return SerialStream(server.slave_path)
 
-    settings: dict[str, object] = {"rate_hz": 100.0, "timeout": 0.3, "retry_delay": 0.1, **opts}
+    settings: dict[str, object] = {
+        "rate_hz": 100.0,
+        "timeout": 0.3,
+        "retry_delay": 0.1,
+        "reset_timeout": 1.0,
+        **opts,
+    }
     options = DriverOptions(**settings)  # type: ignore[arg-type]
     driver = NdiDriver(opener, tools or _tools(), frames.append, options, label="test")
     rig = Rig(core, server, driver, truth, frames)

@@ -105,6 +105,7 @@ class DriverOptions:
     reply_options: int = 0x0801
     baud: int = 115200
     comm_wait: float = 0.15  # after COMM's OKAY, before the host switches (>= 100 ms)
+    settle_before_break: float = 0.05
     pad_rom_to_1024: bool = False
     retry_delay: float = 0.5
     max_retry_delay: float = 3.0
@@ -316,6 +317,9 @@ class NdiDriver:
                 return  # TCP: INIT is allowed in any mode
         assert self._stream is not None
         self.conn.start_break(self.clock())
+        # let a command still in flight reach the device at the rate it was sent with, so
+        # it is not mistaken for one at 9600 after we switch (the flush cannot recall it)
+        await asyncio.sleep(self.opts.settle_before_break)
         if self.break_hook is not None:
             await self._stream.set_baud(9600)
             await self._stream.flush_input()

@@ -67,7 +67,11 @@ class SimServer:
         self.clock = clock
         self.on_write = on_write
         self.core_factory = core_factory
-        self.counters: dict[str, int] = {"breaks": 0, "wrong_baud_bytes": 0, "writes": 0}
+        self.counters: dict[str, int] = {
+            "breaks": 0,
+            "wrong_baud_bytes": 0,
+            "writes": 0,
+        }
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
