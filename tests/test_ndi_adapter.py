@@ -147,3 +147,31 @@ async def test_daemon_serves_tracking_topic(make_daemon: MakeDaemon) -> None:
         assert {t["role"] for t in msg["tools"]} == set(ndi.ROLE_FRAME)
         patient = next(t for t in msg["tools"] if t["role"] == "patient")
         assert patient["status"] == "ok" and len(patient["pose"]["orientation"]) == 4
+
+
+async def test_silent_tracker_is_a_fault_on_status_and_recovers() -> None:
+    h = Harness()
+    cfg = ndi.Config(reset_timeout_s=0.5, timeout_s=0.3, sim=ndi.SimSettings(break_silence_s=0.1))
+    svc = ndi.NdiService(cfg)
+    await svc.start(h.ctx)
+    try:
+        await _until(lambda: h.frames.edge("N", "O_head") is not None)
+        assert svc.sim is not None
+        with svc.sim.locked():
+            svc.sim.core.muted = True
+        await _until(lambda: svc.status().state == "fault")
+        st = svc.status()
+        assert not st.ok and st.counters["timeouts"] >= 1 and "re-synchronising" in st.detail
+        assert all(h.frames.edge("N", f) is None for f in ndi.ROLE_FRAME.values())  # no stale
+        gone = h.last()  # the loss itself was published: every tool missing
+        assert all(t.status == "missing" and t.pose is None for t in gone.tools)
+        assert gone.system_status and gone.system_status[0].startswith("tracker_")
+        n = len(h.published)
+        await asyncio.sleep(0.2)
+        assert len(h.published) == n  # nothing more while it is silent
+        with svc.sim.locked():
+            svc.sim.core.muted = False
+        await _until(lambda: svc.status().state == "tracking" and len(h.published) > n)
+        assert svc.status().ok
+    finally:
+        await svc.stop()

@@ -254,3 +254,14 @@ async def test_port_that_fails_to_open_is_retried() -> None:
             assert attempts == 3 and driver.counters["transport_errors"] == 2
         finally:
             await driver.stop()
+
+
+async def test_comm_with_handshake_at_a_faster_rate() -> None:
+    r = await _rig(baud=230400, handshake=True)
+    try:
+        await _until(lambda: len(r.frames) >= 3)
+        assert (r.core.baud, r.core.handshake) == (230400, True)
+        r.check_frames_within_noise()
+    finally:
+        await r.driver.stop()
+        r.server.stop()

@@ -8,6 +8,7 @@ import signal
 import threading
 from typing import Any
 
+from devices.ndi.rom import SYNTHETIC_TOOLS
 from devices.ndi.scripted import ScriptedWorld
 from devices.ndi.sim_server import SimServer
 from devices.ndi.simulator import SimConfig, TrackerCore
@@ -40,6 +41,27 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--no-check-baud", action="store_true", help="answer whatever baud the host's termios says"
     )
+    p.add_argument(
+        "--occlude",
+        action="append",
+        default=[],
+        metavar="TOOL",
+        help="never visible (synthetic tool stem: patient, clicker, tool, hmd, ...)",
+    )
+    p.add_argument(
+        "--partial",
+        action="append",
+        default=[],
+        metavar="TOOL",
+        help="partially out of volume (port status bit 7, larger fit error)",
+    )
+    p.add_argument(
+        "--out-of-volume",
+        action="append",
+        default=[],
+        metavar="TOOL",
+        help="outside the characterised volume (reported only with option 0800)",
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.set_defaults(func=run)  # fmt: skip
 
@@ -47,6 +69,15 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     world = ScriptedWorld(moving=not args.static)
+    for flag, vis in (
+        ("occlude", "missing"),
+        ("partial", "partial"),
+        ("out_of_volume", "out_of_volume"),
+    ):
+        for stem in getattr(args, flag):
+            if stem not in SYNTHETIC_TOOLS:
+                raise SystemExit(f"unknown tool {stem!r}; one of {sorted(SYNTHETIC_TOOLS)}")
+            world.set_visibility(SYNTHETIC_TOOLS[stem][0], vis)  # type: ignore[arg-type]
     cfg = SimConfig(
         noise_rms_m=args.noise_mm * 1e-3,
         frame_rate_hz=args.frame_rate,

@@ -104,6 +104,7 @@ class DriverOptions:
     use_bx: bool = True
     reply_options: int = 0x0801
     baud: int = 115200
+    handshake: bool = False  # RTS/CTS after COMM (NDI recommends it at 921600 and above)
     comm_wait: float = 0.15  # after COMM's OKAY, before the host switches (>= 100 ms)
     settle_before_break: float = 0.05
     pad_rom_to_1024: bool = False
@@ -340,10 +341,12 @@ class NdiDriver:
         ev = await self._request(Command("INIT"))
         if isinstance(ev, Warning):
             log.warning("%r: INIT warned %02X (%s)", self, ev.code, ev.meaning)
-        if self._stream is not None and self._stream.supports_break and self.opts.baud != 9600:
-            await self._request(Command("COMM", f"{COMM_CODES[self.opts.baud]}0000"))
+        needs_comm = self.opts.baud != 9600 or self.opts.handshake
+        if self._stream is not None and self._stream.supports_break and needs_comm:
+            hs = "1" if self.opts.handshake else "0"
+            await self._request(Command("COMM", f"{COMM_CODES[self.opts.baud]}000{hs}"))
             await asyncio.sleep(self.opts.comm_wait)  # OKAY came at the old rate
-            await self._stream.set_baud(self.opts.baud)
+            await self._stream.set_baud(self.opts.baud, self.opts.handshake)
         ev = await self._request(Command("APIREV"))
         self.apirev = ev.text if isinstance(ev, TextReply) else ""
         stale = await self._request(Command("PHSR", "00"))

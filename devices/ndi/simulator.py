@@ -132,6 +132,7 @@ class TrackerCore:
         self.rng = np.random.default_rng(self.config.seed)
         self.mode = st.Mode.RESET
         self.baud = 9600
+        self.handshake = False
         self.handles: dict[int, Handle] = {}
         self._line = bytearray()
         self._t0 = now  # frame counter origin (the first command's time if None)
@@ -151,6 +152,7 @@ class TrackerCore:
             return []
         self.mode = st.Mode.RESET
         self.baud = 9600
+        self.handshake = False
         self.handles.clear()
         self._line.clear()
         self._cache.clear()
@@ -229,6 +231,7 @@ class TrackerCore:
         ):
             return 0x06
         self.baud = BAUDS[p[0].upper()]  # OKAY goes out at the old rate (the host waits)
+        self.handshake = p[4] == "1"
         return OKAY
 
     def _cmd_apirev(self, p: str, now: float) -> bytes | int:

@@ -32,7 +32,7 @@ class ByteStream(Protocol):
 
     async def flush_input(self) -> None: ...
 
-    async def set_baud(self, baud: int) -> None: ...
+    async def set_baud(self, baud: int, rtscts: bool = False) -> None: ...
 
     async def aclose(self) -> None: ...
 
@@ -106,9 +106,11 @@ class SerialStream:
         except (termios.error, OSError) as e:
             raise NdiTransportError(f"{self.port}: break failed: {e}") from e
 
-    async def set_baud(self, baud: int) -> None:
+    async def set_baud(self, baud: int, rtscts: bool = False) -> None:
+        """Host line settings: 8N1 at ``baud``, RTS/CTS handshake on or off."""
         try:
             self._ser.baudrate = baud
+            self._ser.rtscts = rtscts
         except (serial.SerialException, ValueError, OSError) as e:
             raise NdiTransportError(f"{self.port}: cannot set {baud} baud: {e}") from e
 
@@ -161,7 +163,7 @@ class TcpStream:
     async def send_break(self) -> None:
         return None
 
-    async def set_baud(self, baud: int) -> None:
+    async def set_baud(self, baud: int, rtscts: bool = False) -> None:
         return None
 
     async def aclose(self) -> None:

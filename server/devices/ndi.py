@@ -73,12 +73,14 @@ class Config(BaseModel):
     mode: Literal["simulated", "serial", "tcp", "off"] = "simulated"
     port: str = Field(default="/dev/ttyUSB0", description="serial port (mode serial)")
     baud: int = Field(default=115200, description="rate negotiated with COMM after INIT")
+    handshake: bool = Field(default=False, description="RTS/CTS after COMM")
     host: str = Field(default="", description="Vega address (mode tcp)")
     tcp_port: int = Field(default=8765, ge=1, le=65535)
     rate_hz: float = Field(default=60.0, ge=0.0, le=400.0, description="0 = as fast as possible")
     use_bx: bool = True
     reply_options: str = Field(default="0801", pattern=r"^[0-9A-Fa-f]{4}$")
-    timeout_s: float = Field(default=1.0, gt=0.0, le=10.0)
+    timeout_s: float = Field(default=1.0, gt=0.0, le=10.0, description="reply timeout")
+    reset_timeout_s: float = Field(default=5.0, gt=0.0, le=30.0, description="RESET after break")
     tools: list[ToolEntry] = Field(default_factory=_default_tools)
     sim: SimSettings = Field(default_factory=SimSettings)
 
@@ -125,6 +127,7 @@ class NdiService(DeviceService):
         self.ctx: DeviceContext | None = None
         self._roles: dict[str, str] = {t.name: t.role for t in config.tools}
         self.published = 0
+        self._last_frame_number = 0
 
     def __repr__(self) -> str:
         return f"<NdiService {self.config.mode} {self.driver!r}>"
@@ -139,10 +142,18 @@ class NdiService(DeviceService):
             use_bx=cfg.use_bx,
             reply_options=int(cfg.reply_options, 16),
             baud=cfg.baud,
+            handshake=cfg.handshake,
             timeout=cfg.timeout_s,
+            reset_timeout=cfg.reset_timeout_s,
         )
         self.driver = NdiDriver(
-            opener, tools, self._on_frame, opts, label=cfg.mode, clock=ctx.clock
+            opener,
+            tools,
+            self._on_frame,
+            opts,
+            label=cfg.mode,
+            clock=ctx.clock,
+            on_state=self._on_state,
         )
         await self.driver.start()
 
@@ -221,16 +232,48 @@ class NdiService(DeviceService):
                     "status": p.status,
                 }
             )
+        self._last_frame_number = frame.frame_number or 0
         ctx.publish(
             "tracking",
             {
                 "stamp": frame.stamp,
-                "frame_number": frame.frame_number or 0,
+                "frame_number": self._last_frame_number,
                 "tools": tools,
                 "system_status": list(frame.system_status),
             },
         )
         self.published += 1
+
+    def _on_state(self, state: str, detail: str) -> None:
+        """Leaving tracking (re-sync, fault, stop): no pose of ours may stay in the graph."""
+        if state == "tracking" or self.ctx is None:
+            return
+        ctx = self.ctx
+        had = [r for r in self._roles.values() if ctx.frames.edge("N", ROLE_FRAME[r]) is not None]
+        for role in self._roles.values():
+            ctx.frames.remove("N", ROLE_FRAME[role])
+        if had:
+            ctx.publish(
+                "tracking",
+                {
+                    "stamp": ctx.clock(),
+                    "frame_number": self._last_frame_number,
+                    "tools": [
+                        {
+                            "name": name,
+                            "role": role,
+                            "frame": "N",
+                            "child_frame": ROLE_FRAME[role],
+                            "visible": False,
+                            "pose": None,
+                            "rms_error_m": None,
+                            "status": "missing",
+                        }
+                        for name, role in self._roles.items()
+                    ],
+                    "system_status": [f"tracker_{state}"],
+                },
+            )
 
     async def stop(self) -> None:
         if self.driver is not None:
