@@ -1,8 +1,9 @@
 """NDI benchmark: parse time of 6-tool BX and TX replies; end-to-end latency over the pty.
 
-End to end = from the simulator's write() of a BX reply to the frame-graph update the daemon
-adapter's callback makes from it, polling at 60 Hz through a real pty (simulator thread <-> our
-asyncio driver). Budget: p99 < 2 ms. The last stdout line is one JSON object.
+End to end = from the simulator's write() of a BX reply to the frame-graph update made from it,
+polling at 60 Hz through a real pty (simulator thread <-> our asyncio driver): once with 6 tools
+and a minimal callback, once through the daemon adapter itself (SimWorld, 5 roles, tracking
+topic payload built). Budget: p99 < 2 ms for both. The last stdout line is one JSON object.
 
     python bench/ndi_bench.py [--quick]
 """
@@ -29,7 +30,7 @@ from devices.ndi.driver import DriverOptions, NdiDriver, ToolConfig, TrackingFra
 from devices.ndi.scripted import ScriptedWorld
 from devices.ndi.sim_server import SimServer
 from devices.ndi.simulator import SimConfig, TrackerCore, binary_reply, reply
-from devices.ndi.tracking import DeviceSample, format_bx_body, format_tx
+from devices.ndi.tracking import DeviceSample, format_bx_body, format_tx, parse_bx
 from devices.ndi.transport import ByteStream, SerialStream
 from server.frames import FrameGraph
 
@@ -63,12 +64,12 @@ def _parse_time(wire: bytes, cmd: str, n: int) -> float:
 async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
     world = ScriptedWorld()
     core = TrackerCore(world, SimConfig(seed=1))
-    writes: list[float] = []
-    arrivals: list[float] = []
+    writes: list[tuple[float, bytes]] = []
+    arrivals: list[tuple[float, int | None]] = []
 
     def on_write(data: bytes, t: float) -> None:
         if data[:2] == b"\xc4\xa5":
-            writes.append(t)
+            writes.append((t, data))  # decoded after the run, not on the measured path
 
     server = SimServer(core, break_silence=0.1, clock=time.perf_counter, on_write=on_write)
     server.start()
@@ -80,7 +81,7 @@ async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
                 graph.set("N", f"O_{p.name}", p.T, stamp=f.stamp, source="ndi")
             else:
                 graph.remove("N", f"O_{p.name}")
-        arrivals.append(time.perf_counter())
+        arrivals.append((time.perf_counter(), f.frame_number))
 
     async def opener() -> ByteStream:
         return SerialStream(server.slave_path)
@@ -93,14 +94,72 @@ async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
         await asyncio.sleep(0.01)
     first = len(arrivals)
     await asyncio.sleep(seconds)
+    measured = arrivals[first:]
     await driver.stop()
     server.stop()
-    # one outstanding request: BX writes and frames pair up in order
-    w0 = len(writes) - len(arrivals)
-    lat = [a - w for a, w in zip(arrivals[first:], writes[w0 + first :], strict=False)]
+    lat = _pair(writes, measured)
     counters = dict(driver.counters)
     counters["frames_measured"] = len(lat)
     return lat, counters
+
+
+def _pair(
+    writes: list[tuple[float, bytes]], arrivals: list[tuple[float, int | None]]
+) -> list[float]:
+    """Match each delivered frame with the first reply that carried its frame number (the
+    driver skips replies that repeat a frame number, so counts alone do not pair them)."""
+    first_write: dict[int, float] = {}
+    for t, data in writes:
+        fn = parse_bx(data[6:-2], 0x0801).frame_number
+        if fn is not None and fn not in first_write:
+            first_write[fn] = t
+    return [t - first_write[fn] for t, fn in arrivals if fn is not None and fn in first_write]
+
+
+async def _adapter_latency(seconds: float) -> tuple[list[float], dict[str, int]]:
+    """The daemon's own path: NdiService (simulated mode, SimWorld, 5 roles) -> FrameGraph."""
+    import logging
+
+    from server.devices import ndi as adapter
+    from server.devices.base import DeviceContext
+    from server.simworld import SimWorld
+
+    graph = FrameGraph(clock=time.perf_counter)
+    writes: list[tuple[float, bytes]] = []
+    arrivals: list[tuple[float, int | None]] = []
+
+    def publish(topic: str, data: dict[str, object]) -> None:
+        if topic == "tracking":  # called right after the frame-graph updates of a frame
+            fn = data.get("frame_number")
+            arrivals.append((time.perf_counter(), fn if isinstance(fn, int) else None))
+
+    ctx = DeviceContext(
+        frames=graph,
+        publish=publish,
+        world=SimWorld.default(),
+        log=logging.getLogger("bench.ndi"),
+        data_dir="/tmp",
+        clock=time.perf_counter,
+    )
+    svc = adapter.NdiService(adapter.Config(sim=adapter.SimSettings(break_silence_s=0.1)))
+    await svc.start(ctx)
+    assert svc.sim is not None
+
+    def on_write(data: bytes, t: float) -> None:
+        if data[:2] == b"\xc4\xa5":
+            writes.append((t, data))
+
+    t_end = time.perf_counter() + 15.0
+    while not arrivals and time.perf_counter() < t_end:
+        await asyncio.sleep(0.01)
+    svc.sim.on_write = on_write  # from the next reply on
+    await asyncio.sleep(0.1)
+    first = len(arrivals)
+    await asyncio.sleep(seconds)
+    status = svc.status()
+    measured = arrivals[first:]  # before stop(): stopping publishes the loss of tracking
+    await svc.stop()
+    return _pair(writes, measured), dict(status.counters)
 
 
 def main() -> int:
@@ -113,11 +172,18 @@ def main() -> int:
     tx = reply(format_tx(s, 0, 0x0801))
     t_bx = _parse_time(bx, "BX", n)
     t_tx = _parse_time(tx, "TX", n)
-    lat, counters = asyncio.run(_latency(5.0 if args.quick else 20.0))
+    secs = 5.0 if args.quick else 20.0
+    lat, counters = asyncio.run(_latency(secs))
+    alat, acounters = asyncio.run(_adapter_latency(secs))
     ok_run = len(lat) > 10 and counters["resyncs"] == 0
+    ok_run = ok_run and len(alat) > 10 and acounters["resyncs"] == 0
     lat_ms = sorted(x * 1e3 for x in lat) or [float("nan")]
+    alat_ms = sorted(x * 1e3 for x in alat) or [float("nan")]
     p50 = float(np.percentile(lat_ms, 50))
     p99 = float(np.percentile(lat_ms, 99))
+    a50 = float(np.percentile(alat_ms, 50))
+    a99 = float(np.percentile(alat_ms, 99))
+    worst99 = max(p99, a99)
     print(f"{'figure':<42}{'value':>12}")
     print(f"{'parse 6-tool BX reply (' + str(len(bx)) + ' B), median':<42}{t_bx * 1e6:>9.1f} us")
     print(f"{'parse 6-tool TX reply (' + str(len(tx)) + ' B), median':<42}{t_tx * 1e6:>9.1f} us")
@@ -125,19 +191,25 @@ def main() -> int:
     print(f"{'sim write -> frame graph, p99':<42}{p99:>9.3f} ms")
     print(f"{'sim write -> frame graph, max':<42}{lat_ms[-1]:>9.3f} ms")
     print(f"{'frames measured':<42}{len(lat):>12}")
+    print(f"{'daemon adapter (SimWorld, 5 roles), p50':<42}{a50:>9.3f} ms")
+    print(f"{'daemon adapter, p99':<42}{a99:>9.3f} ms")
+    print(f"{'daemon adapter, frames measured':<42}{len(alat):>12}")
     print(f"{'budget p99':<42}{BUDGET_P99_MS:>9.3f} ms")
     result = {
         "bench": "ndi_bench",
-        "ok": bool(ok_run and p99 < BUDGET_P99_MS),
+        "ok": bool(ok_run and worst99 < BUDGET_P99_MS),
         "parse_bx_6_us": round(t_bx * 1e6, 2),
         "parse_tx_6_us": round(t_tx * 1e6, 2),
         "latency_p50_ms": round(p50, 4),
         "latency_p99_ms": round(p99, 4),
         "latency_max_ms": round(lat_ms[-1], 4),
         "frames": len(lat),
-        "resyncs": counters["resyncs"],
+        "adapter_latency_p50_ms": round(a50, 4),
+        "adapter_latency_p99_ms": round(a99, 4),
+        "adapter_frames": len(alat),
+        "resyncs": counters["resyncs"] + acounters["resyncs"],
         "budget": BUDGET_P99_MS,
-        "ratio": round(p99 / BUDGET_P99_MS, 4),
+        "ratio": round(worst99 / BUDGET_P99_MS, 4),
     }
     print(json.dumps(result))
     return 0
