@@ -11,6 +11,7 @@ import logging
 import time
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as dist_version
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +71,7 @@ class Daemon:
         self._started = 0.0
         self._stopped = asyncio.Event()
         self._ratelog = RateLimitedLog(log)
+        self.event_handlers: dict[str, list[Callable[[dict[str, Any]], None]]] = {}
         self.port = 0
 
     def __repr__(self) -> str:
@@ -128,6 +130,7 @@ class Daemon:
                 log=logging.getLogger(f"ramsd.{name}"),
                 data_dir=self.config.data_dir,
                 clock=self.clock,
+                on_event=self.on_device_event,
             )
             try:
                 await service.start(ctx)
@@ -250,6 +253,20 @@ class Daemon:
             )
             return
         self.hub.publish(msg)
+
+    def add_event_handler(self, source: str, handler: Callable[[dict[str, Any]], None]) -> None:
+        """Hand a device's events (e.g. clicker ``select_target``) to a pipeline."""
+        self.event_handlers.setdefault(source, []).append(handler)
+
+    def on_device_event(self, source: str, event: dict[str, Any]) -> None:
+        handlers = self.event_handlers.get(source, [])
+        if not handlers:
+            log.debug("device event with no pipeline attached", **kv(source=source, **event))
+        for handler in handlers:
+            try:
+                handler(event)
+            except Exception:
+                log.exception("event handler failed", **kv(source=source))
 
     def topic_available(self, name: str) -> bool:
         return not TOPICS[name].simulated_only or self.simulated

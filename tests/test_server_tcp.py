@@ -479,3 +479,20 @@ async def test_simulated_hmd_marker_follows_the_streamed_head(make_daemon: MakeD
     got = d.world.marker_pose("hmd")
     assert got is not None
     np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+async def test_clicker_events_are_handed_to_pipelines(make_daemon: MakeDaemon) -> None:
+    """A simulated click reaches both the ``clicker`` topic and a registered pipeline."""
+    d = await make_daemon(
+        **{
+            "devices.clicker.mode": "simulated",
+            "devices.clicker.sim_script": "idle:0.2,press:0.1,loop",
+        }
+    )
+    handed: list[dict[str, object]] = []
+    d.add_event_handler("clicker", handed.append)
+    async with StubClient(port=d.port) as c:
+        sub = await c.subscribe("clicker")
+        while (await sub.next(timeout=5.0))["event"] != "select_target":
+            pass
+    assert any(e["event"] == "select_target" for e in handed)
