@@ -24,7 +24,6 @@ timeout (as a :class:`Timeout` event). From ``BROKEN`` the only way on is a re-s
 from __future__ import annotations
 
 import enum
-from collections import deque
 from typing import Final
 
 from devices.ndi import state as st
@@ -104,7 +103,6 @@ class NdiConnection:
         self._sent_at = 0.0
         self._deadline: float | None = None
         self._buf = bytearray()
-        self._events: deque[Event] = deque()
         self._closed = False
         self.discarded_bytes = 0  # junk skipped while waiting for RESET
 
@@ -134,7 +132,6 @@ class NdiConnection:
     def start_break(self, now: float) -> None:
         """The driver is about to send a break: forget everything, wait for RESET."""
         self._buf.clear()
-        self._events.clear()
         self.pending = None
         self.state = ConnState.RESETTING
         self._sent_at = now
@@ -144,16 +141,11 @@ class NdiConnection:
     def forget(self) -> None:
         """The link was re-opened (TCP reconnect): nothing outstanding, device mode unknown."""
         self._buf.clear()
-        self._events.clear()
         self.pending = None
         self.state = ConnState.IDLE
         self._deadline = None
         self.mode = st.Mode.RESET
         self._closed = False
-
-    def assume_mode(self, mode: st.Mode) -> None:
-        """After a reconnect to a device in an unknown mode (e.g. INIT is always allowed)."""
-        self.mode = mode
 
     # -- time --------------------------------------------------------------------------------
     def get_timer(self) -> float | None:
@@ -179,8 +171,6 @@ class NdiConnection:
         self._buf += data
 
     def next_event(self) -> Event | _NeedData:
-        if self._events:
-            return self._events.popleft()
         if self._closed:
             self._break_link()
             raise NdiProtocolError("the port was closed", "closed")

@@ -270,7 +270,7 @@ class NdiDriver:
     def _count(self, e: Exception) -> None:
         if isinstance(e, NdiTimeout):
             self.counters["timeouts"] += 1
-        elif isinstance(e, NdiProtocolError):
+        elif isinstance(e, NdiProtocolError) and e.kind != "closed":
             key = e.kind if e.kind in self.counters else "garbage"
             self.counters[key] += 1
         elif isinstance(e, NdiDeviceError):

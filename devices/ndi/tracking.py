@@ -11,6 +11,7 @@ in mm RMS. Our units: metres, quaternion [x, y, z, w] normalised. The conversion
 from __future__ import annotations
 
 import math
+import re
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -119,6 +120,13 @@ class _Text:
             raise NdiProtocolError(f"TX record does not end with LF after {what}")
 
 
+_H = rb"([0-9A-Fa-f]{2})"
+_S5 = rb"([+-][0-9]{5})"
+_S6 = rb"([+-][0-9]{6})"
+_X8 = rb"([0-9A-Fa-f]{8})"
+_TX_VALID = re.compile(_H + _S5 * 4 + _S6 * 3 + _S5 + _X8 + _X8 + rb"\n")
+
+
 def parse_tx(payload: bytes, options: int = OPT_TRANSFORMS) -> TrackingReply:
     """Parse a TX reply payload (CRC already checked and stripped)."""
     options = check_options(options)
@@ -127,6 +135,17 @@ def parse_tx(payload: bytes, options: int = OPT_TRANSFORMS) -> TrackingReply:
     if options & OPT_TRANSFORMS:
         n = c.hex(2, "handle count")
         for _ in range(n):
+            m = _TX_VALID.match(payload, c.i)  # the common record in one C call
+            if m is not None:
+                g = m.groups()
+                q = [int(v) / 1e4 for v in g[1:5]]
+                t = [int(v) / 1e2 for v in g[5:8]]
+                c.i = m.end()
+                tools.append(
+                    _record(int(g[0], 16), "valid", int(g[9], 16), int(g[10], 16), q, t,
+                            int(g[8]) / 1e4)
+                )  # fmt: skip
+                continue
             h = c.hex(2, "port handle")
             word = next(
                 (w for w in (b"MISSING", b"DISABLED", b"UNOCCUPIED") if c.startswith(w)), None
