@@ -83,9 +83,9 @@ async def _rig(*, tcp: bool = False, tools: list[ToolConfig] | None = None, **op
 
     settings: dict[str, object] = {
         "rate_hz": 100.0,
-        "timeout": 0.3,
+        "timeout": 1.0,
         "retry_delay": 0.1,
-        "reset_timeout": 1.0,
+        "reset_timeout": 1.5,
         **opts,
     }
     options = DriverOptions(**settings)  # type: ignore[arg-type]
