@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections.abc import AsyncIterator, Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -12,7 +13,9 @@ import pytest
 from pydantic import ValidationError
 
 from clients.unity_stub.client import StubClient
+from devices.ndi import rom as romlib
 from protocol.topics import TrackingMessage
+from server.config import ConfigError, load_config
 from server.devices import ndi
 from server.devices.base import DeviceContext
 from server.frames import FrameGraph
@@ -175,3 +178,41 @@ async def test_silent_tracker_is_a_fault_on_status_and_recovers() -> None:
         assert svc.status().ok
     finally:
         await svc.stop()
+
+
+def test_toml_config_with_tools(tmp_path: Path) -> None:
+    rom = tmp_path / "drill.rom"
+    rom.write_bytes(romlib.synthetic_rom_path("tool").read_bytes())
+    cfg_file = tmp_path / "ramsd.toml"
+    cfg_file.write_text(
+        f"""
+[devices.ndi]
+mode = "serial"
+port = "/dev/ttyUSB3"
+baud = 921600
+handshake = true
+rate_hz = 20
+
+[[devices.ndi.tools]]
+name = "drill"
+role = "tool"
+rom = "{rom}"
+
+[[devices.ndi.tools]]
+name = "ref"
+role = "reference"
+"""
+    )
+    cfg = load_config(str(cfg_file)).devices.ndi
+    assert (cfg.mode, cfg.port, cfg.baud, cfg.handshake, cfg.rate_hz) == (
+        "serial",
+        "/dev/ttyUSB3",
+        921600,
+        True,
+        20.0,
+    )
+    assert [(t.name, t.role) for t in cfg.tools] == [("drill", "tool"), ("ref", "reference")]
+    assert cfg.tools[0].rom_path() == rom
+    assert cfg.tools[1].rom_path() == romlib.synthetic_rom_path("reference")
+    with pytest.raises(ConfigError):
+        load_config(None, {"devices.ndi.baud": 1234})

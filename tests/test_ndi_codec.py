@@ -25,7 +25,7 @@ from devices.ndi.events import (
     SystemStatus,
     TextReply,
     TrackingReply,
-    Warning,
+    WarningReply,
 )
 from devices.ndi.tracking import DeviceSample, format_bx_body, format_tx, parse_bx, parse_tx
 
@@ -252,8 +252,8 @@ def _wire(payload: bytes) -> bytes:
 
 REPLY_CASES = [
     ("INIT", "", st.Mode.RESET, _wire(b"OKAY"), Okay),
-    ("INIT", "", st.Mode.RESET, b"WARNING7423\r", Warning),
-    ("PINIT", "01", st.Mode.SETUP, _wire(b"WARNING02"), Warning),
+    ("INIT", "", st.Mode.RESET, b"WARNING7423\r", WarningReply),
+    ("PINIT", "01", st.Mode.SETUP, _wire(b"WARNING02"), WarningReply),
     ("INIT", "", st.Mode.RESET, b"ERROR016BC2\r", DeviceErrorReply),
     ("TSTART", "", st.Mode.SETUP, b"ERROR0C4E42\r", DeviceErrorReply),
     ("APIREV", "", st.Mode.SETUP, b"G.001.0056001\r", TextReply),

@@ -45,7 +45,7 @@ from devices.ndi.events import (
     TextReply,
     Timeout,
     TrackingReply,
-    Warning,
+    WarningReply,
 )
 from devices.ndi.tracking import check_options, parse_bx, parse_tx
 
@@ -310,7 +310,7 @@ class NdiConnection:
             if code_s == "" or (len(code_s) == 2 and all(c in _HEX for c in payload[7:])):
                 code = int(code_s or "0", 16)
                 meaning = WARNING_MEANINGS.get(code, "reserved warning code")
-                return self._done(Warning(cmd, code, meaning), st.next_mode(self.mode, cmd))
+                return self._done(WarningReply(cmd, code, meaning), st.next_mode(self.mode, cmd))
         if cmd in EXPECTS_OKAY:
             if text != "OKAY":
                 raise self._fail(f"unexpected reply to {cmd}: {text[:40]!r}", "unexpected")

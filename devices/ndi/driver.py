@@ -43,7 +43,7 @@ from devices.ndi.events import (
     Reset,
     TextReply,
     TrackingReply,
-    Warning,
+    WarningReply,
 )
 from devices.ndi.rom import pvwr_commands
 from devices.ndi.transport import ByteStream, NdiTransportError
@@ -339,7 +339,7 @@ class NdiDriver:
         await self._reset_line()
         self._set_state("initializing", "INIT")
         ev = await self._request(Command("INIT"))
-        if isinstance(ev, Warning):
+        if isinstance(ev, WarningReply):
             log.warning("%r: INIT warned %02X (%s)", self, ev.code, ev.meaning)
         needs_comm = self.opts.baud != 9600 or self.opts.handshake
         if self._stream is not None and self._stream.supports_break and needs_comm:
@@ -385,7 +385,7 @@ class NdiDriver:
                 t.error = str(e)
                 log.error("%r: %s of tool %s failed: %s", self, verb, t.tool.name, e)
                 continue
-            if isinstance(r, Warning):
+            if isinstance(r, WarningReply):
                 log.warning("%r: %s %s warned: %s", self, verb, t.tool.name, r.meaning)
             if verb == "PENA":
                 t.enabled = True

@@ -100,7 +100,7 @@ class Okay(Event):
 
 
 @dataclass(frozen=True)
-class Warning(Event):
+class WarningReply(Event):
     command: str
     code: int  # 0 = the older "WARNING" with no code
     meaning: str
