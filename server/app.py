@@ -9,9 +9,9 @@ import asyncio
 import contextlib
 import logging
 import time
+from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as dist_version
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
