@@ -265,3 +265,19 @@ async def test_comm_with_handshake_at_a_faster_rate() -> None:
     finally:
         await r.driver.stop()
         r.server.stop()
+
+
+async def test_stop_during_a_fault_is_prompt() -> None:
+    r = await _rig()
+    try:
+        await _until(lambda: len(r.frames) >= 2)
+        with r.server.locked():
+            r.core.muted = True
+        await _until(lambda: r.driver.state == "fault")
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        await r.driver.stop()
+        assert r.driver.state == "stopped"
+        assert loop.time() - t0 < 2.5  # cancelled, not waiting out a RESET timeout
+    finally:
+        r.server.stop()

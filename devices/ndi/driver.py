@@ -194,7 +194,11 @@ class NdiDriver:
             self._task = asyncio.create_task(self._run(), name=f"ndi-driver-{self.label}")
 
     async def stop(self) -> None:
+        """TSTOP if tracking (the loop ends after its current request), then close. Not
+        tracking (bring-up, re-sync, fault): nothing to stop on the device, cancel at once."""
         self._stopping = True
+        if self._task is not None and self.state != "tracking":
+            self._task.cancel()
         if self._task is not None:
             try:
                 await asyncio.wait_for(asyncio.shield(self._task), 3.0)
