@@ -80,6 +80,17 @@ def test_after_comm_only_the_new_rate_is_heard() -> None:
             ser.close()
 
 
+def test_wire_delay_still_answers_every_command() -> None:
+    with SimServer(TrackerCore(), wire_delay=True, break_silence=5.0) as srv:
+        ser = serial.Serial(srv.slave_path, 9600, timeout=0)
+        try:
+            for _ in range(3):
+                ser.write(Command("APIREV").encode())
+                assert _read(ser) == b"G.001.0056001\r"
+        finally:
+            ser.close()
+
+
 def test_tcp_vega_mode() -> None:
     with SimServer(TrackerCore(), pty_enabled=False, tcp_port=0) as srv:
         assert srv.tcp_port is not None and srv.slave_path == ""

@@ -42,6 +42,11 @@ def register(subparsers: Any) -> None:
         "--no-check-baud", action="store_true", help="answer whatever baud the host's termios says"
     )
     p.add_argument(
+        "--wire-delay",
+        action="store_true",
+        help="delay each reply by its wire time at the current rate (10 bits/byte)",
+    )
+    p.add_argument(
         "--occlude",
         action="append",
         default=[],
@@ -92,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         core_factory=lambda: TrackerCore(world, cfg),
         break_silence=args.break_silence,
         check_baud=not args.no_check_baud,
+        wire_delay=args.wire_delay,
     )
     done = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: done.set())
