@@ -3,7 +3,9 @@
 End to end = from the simulator's write() of a BX reply to the frame-graph update made from it,
 polling at 60 Hz through a real pty (simulator thread <-> our asyncio driver): once with 6 tools
 and a minimal callback, once through the daemon adapter itself (SimWorld, 5 roles, tracking
-topic payload built). Budget: p99 < 2 ms for both. The last stdout line is one JSON object.
+topic payload built), and once with the simulator in its own process, as a real tracker is
+(no GIL shared with the driver). Budget: p99 < 2 ms for all three; "ratio" uses the worst.
+The last stdout line is one JSON object.
 
     python bench/ndi_bench.py [--quick]
 """
@@ -13,9 +15,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import multiprocessing as mp
 import statistics
 import sys
 import time
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
@@ -103,6 +107,61 @@ async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
     return lat, counters
 
 
+def _sim_process(pipe: Connection) -> None:
+    """A tracker in its own process, as real hardware is: no GIL shared with the driver."""
+    writes: list[tuple[float, bytes]] = []
+
+    def on_write(data: bytes, t: float) -> None:
+        if data[:2] == b"\xc4\xa5":
+            writes.append((t, data))
+
+    core = TrackerCore(ScriptedWorld(), SimConfig(seed=1))
+    with SimServer(core, break_silence=0.1, clock=time.perf_counter, on_write=on_write) as srv:
+        pipe.send(srv.slave_path)
+        pipe.recv()  # "stop"
+    pipe.send(writes)
+
+
+async def _latency_other_process(seconds: float) -> tuple[list[float], dict[str, int]]:
+    ctx = mp.get_context("spawn")
+    ours, theirs = ctx.Pipe()
+    proc = ctx.Process(target=_sim_process, args=(theirs,), daemon=True)
+    proc.start()
+    try:
+        path = ours.recv() if ours.poll(30) else ""
+        arrivals: list[tuple[float, int | None]] = []
+        graph = FrameGraph(clock=time.perf_counter)
+
+        def on_frame(f: TrackingFrame) -> None:
+            for p in f.tools:
+                if p.T is not None:
+                    graph.set("N", f"O_{p.name}", p.T, stamp=f.stamp, source="ndi")
+                else:
+                    graph.remove("N", f"O_{p.name}")
+            arrivals.append((time.perf_counter(), f.frame_number))
+
+        async def opener() -> ByteStream:
+            return SerialStream(path)
+
+        tools = [ToolConfig(s, romlib.synthetic_rom_path(s).read_bytes()) for s in STEMS]
+        driver = NdiDriver(opener, tools, on_frame, DriverOptions(rate_hz=60.0))
+        await driver.start()
+        t_end = time.perf_counter() + 15.0
+        while not arrivals and time.perf_counter() < t_end:
+            await asyncio.sleep(0.01)
+        first = len(arrivals)
+        await asyncio.sleep(seconds)
+        measured = arrivals[first:]
+        await driver.stop()
+        ours.send("stop")
+        writes = ours.recv() if ours.poll(30) else []
+    finally:
+        proc.join(timeout=10)
+        if proc.is_alive():
+            proc.kill()
+    return _pair(writes, measured), dict(driver.counters)
+
+
 def _pair(
     writes: list[tuple[float, bytes]], arrivals: list[tuple[float, int | None]]
 ) -> list[float]:
@@ -175,15 +234,20 @@ def main() -> int:
     secs = 5.0 if args.quick else 20.0
     lat, counters = asyncio.run(_latency(secs))
     alat, acounters = asyncio.run(_adapter_latency(secs))
+    plat, pcounters = asyncio.run(_latency_other_process(secs))
     ok_run = len(lat) > 10 and counters["resyncs"] == 0
     ok_run = ok_run and len(alat) > 10 and acounters["resyncs"] == 0
+    ok_run = ok_run and len(plat) > 10 and pcounters["resyncs"] == 0
+    plat_ms = sorted(x * 1e3 for x in plat) or [float("nan")]
+    q50 = float(np.percentile(plat_ms, 50))
+    q99 = float(np.percentile(plat_ms, 99))
     lat_ms = sorted(x * 1e3 for x in lat) or [float("nan")]
     alat_ms = sorted(x * 1e3 for x in alat) or [float("nan")]
     p50 = float(np.percentile(lat_ms, 50))
     p99 = float(np.percentile(lat_ms, 99))
     a50 = float(np.percentile(alat_ms, 50))
     a99 = float(np.percentile(alat_ms, 99))
-    worst99 = max(p99, a99)
+    worst99 = max(p99, a99, q99)
     print(f"{'figure':<42}{'value':>12}")
     print(f"{'parse 6-tool BX reply (' + str(len(bx)) + ' B), median':<42}{t_bx * 1e6:>9.1f} us")
     print(f"{'parse 6-tool TX reply (' + str(len(tx)) + ' B), median':<42}{t_tx * 1e6:>9.1f} us")
@@ -194,6 +258,9 @@ def main() -> int:
     print(f"{'daemon adapter (SimWorld, 5 roles), p50':<42}{a50:>9.3f} ms")
     print(f"{'daemon adapter, p99':<42}{a99:>9.3f} ms")
     print(f"{'daemon adapter, frames measured':<42}{len(alat):>12}")
+    print(f"{'sim in its own process (as hardware), p50':<42}{q50:>9.3f} ms")
+    print(f"{'sim in its own process, p99':<42}{q99:>9.3f} ms")
+    print(f"{'sim in its own process, frames measured':<42}{len(plat):>12}")
     print(f"{'budget p99':<42}{BUDGET_P99_MS:>9.3f} ms")
     result = {
         "bench": "ndi_bench",
@@ -207,7 +274,10 @@ def main() -> int:
         "adapter_latency_p50_ms": round(a50, 4),
         "adapter_latency_p99_ms": round(a99, 4),
         "adapter_frames": len(alat),
-        "resyncs": counters["resyncs"] + acounters["resyncs"],
+        "process_latency_p50_ms": round(q50, 4),
+        "process_latency_p99_ms": round(q99, 4),
+        "process_frames": len(plat),
+        "resyncs": counters["resyncs"] + acounters["resyncs"] + pcounters["resyncs"],
         "budget": BUDGET_P99_MS,
         "ratio": round(worst99 / BUDGET_P99_MS, 4),
     }
