@@ -1,0 +1,67 @@
+"""Joint limits of the LBR iiwa 7 R800 as the driver, guard and simulator use them.
+
+Position, velocity and torque limits come from the robot model (``devices.iiwa.model``, the one
+source of truth, spec section 11). The acceleration limits are not KUKA data: the spec quotes
+RobotLocomotion's estimate derived from the iiwa 14 (8.65 ... 13.17 rad/s^2); we use them as the
+guard's acceleration bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+# TEMPORARY until dev-iiwa-model lands: the spec's section 11 values; replaced by
+# ``from devices.iiwa.model import Q_MAX, Q_MIN, QD_MAX, TAU_MAX`` on merge.
+_DEG = np.pi / 180.0
+Q_MAX = np.array([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0]) * _DEG
+Q_MIN = -Q_MAX
+QD_MAX = np.array([98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0]) * _DEG
+TAU_MAX = np.array([176.0, 176.0, 110.0, 110.0, 110.0, 40.0, 40.0])
+
+N_JOINTS = 7
+
+QDD_MAX: NDArray[np.float64] = np.array([8.65, 5.44, 5.69, 11.01, 11.78, 13.76, 13.17])
+"""rad/s^2, derived (not KUKA data), spec section 11."""
+
+
+@dataclass(frozen=True, eq=False)
+class JointLimits:
+    """Per-joint limits, (7,) float64 each: rad, rad/s, rad/s^2, Nm."""
+
+    q_min: NDArray[np.float64]
+    q_max: NDArray[np.float64]
+    qd_max: NDArray[np.float64]
+    qdd_max: NDArray[np.float64]
+    tau_max: NDArray[np.float64]
+
+    @classmethod
+    def iiwa7(cls) -> JointLimits:
+        return cls(
+            q_min=np.asarray(Q_MIN, dtype=np.float64).copy(),
+            q_max=np.asarray(Q_MAX, dtype=np.float64).copy(),
+            qd_max=np.asarray(QD_MAX, dtype=np.float64).copy(),
+            qdd_max=QDD_MAX.copy(),
+            tau_max=np.asarray(TAU_MAX, dtype=np.float64).copy(),
+        )
+
+    def with_margins(
+        self, position: float = 0.0, velocity_scale: float = 1.0, acceleration_scale: float = 1.0
+    ) -> JointLimits:
+        """Tighter limits: ``position`` rad off each end, velocity and acceleration scaled."""
+        if position < 0 or not 0 < velocity_scale <= 1 or not 0 < acceleration_scale <= 1:
+            raise ValueError(
+                f"margins must tighten: position {position} >= 0, scales in (0, 1], "
+                f"got {velocity_scale}, {acceleration_scale}"
+            )
+        if np.any(self.q_max - self.q_min <= 2 * position):
+            raise ValueError(f"position margin {position} rad leaves no joint range")
+        return JointLimits(
+            q_min=self.q_min + position,
+            q_max=self.q_max - position,
+            qd_max=self.qd_max * velocity_scale,
+            qdd_max=self.qdd_max * acceleration_scale,
+            tau_max=self.tau_max.copy(),
+        )

@@ -1,0 +1,311 @@
+"""FriSession: the client side of an FRI 1.x session, sans-I/O (no socket, no clock).
+
+    session = FriSession(SessionConfig())
+    session.receive_datagram(data, now)        # a monitoring datagram from the controller
+    for payload in session.datagrams_to_send():
+        transport.sendto(payload)              # the command reply, if one is due
+    for event in session.events():             # StateChanged, QualityChanged, Dropped, ...
+        ...
+    session.handle_timer(now)                  # at session.get_timer(): Stalled events
+
+Replies follow the spec's checklist (sections 4, 5.1):
+
+- paced only by received datagrams; never a reply in IDLE;
+- ``receiveMultiplier`` N (absent or 0 = 1): reply when the count of received non-IDLE messages
+  reaches N, then reset; the count survives state changes;
+- header ``{0x34001, own counter (+1 per reply actually sent), monitoring sequenceCounter}``;
+- MONITORING_*: the 1.x SDK default, ``jointPosition`` = ``commandedJointPosition`` (77 B), or
+  header only (``monitor_reply="header"``, the 2.x default);
+- COMMANDING_WAIT: ``jointPosition`` = IPO position (mirror); TORQUE adds zero ``jointTorque``,
+  WRENCH adds a zero ``cartesianWrenchFeedForward``;
+- COMMANDING_ACTIVE: ``jointPosition`` every reply, 7 joints, from the follower through the
+  command guard (clamp or hold, never beyond position/velocity/acceleration limits), plus the
+  zero torque/wrench the mode requires.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from devices.iiwa.follower import TrajectoryFollower
+from devices.iiwa.guard import CommandGuard
+from devices.iiwa.limits import JointLimits
+from devices.iiwa.messages import (
+    ClientCommandMode,
+    CommandMessage,
+    FriCodec,
+    FriDecodeError,
+    MonitoringMessage,
+    Quality,
+    SessionState,
+)
+
+Array = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+EXPLAIN_STATE: dict[SessionState, str] = {
+    SessionState.IDLE: (
+        "the robot controller reports IDLE: no FRI session is open. Start the robot application "
+        "on the smartPAD (or it has just ended)"
+    ),
+    SessionState.MONITORING_WAIT: (
+        "the robot is monitoring, but the connection quality is not yet good enough to command "
+        "it: replies are too late or lost (network, cable, firewall or PC load)"
+    ),
+    SessionState.MONITORING_READY: (
+        "the connection is good, but no overlay motion has been started: the robot application "
+        "must start the FRI motion before the robot can be commanded"
+    ),
+    SessionState.COMMANDING_WAIT: (
+        "an overlay motion is starting; the PC mirrors the robot's position until it is active"
+    ),
+    SessionState.COMMANDING_ACTIVE: "the robot follows the PC's joint commands",
+}
+
+EXPLAIN_SILENCE = (
+    "no FRI packets from the robot controller: is the robot application running with the FRI "
+    "session open, is the client IP/port in the application this PC's, and is the cable in?"
+)
+
+
+def explain_quality(q: Quality) -> str:
+    if q >= Quality.GOOD:
+        return f"connection quality {q.name}: good enough to command the robot"
+    return (
+        f"connection quality {q.name}: too poor to command the robot; the controller sees late "
+        "or lost replies (network trouble, a loaded PC, or a virtual machine)"
+    )
+
+
+# -- events ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StateChanged:
+    old: SessionState | None
+    new: SessionState
+    explanation: str
+
+
+@dataclass(frozen=True)
+class QualityChanged:
+    old: Quality | None
+    new: Quality
+    explanation: str
+
+
+@dataclass(frozen=True)
+class Dropped:
+    reason: str  # counter key, e.g. "parse", "wrong_id", "oversize", "wrong_peer"
+    detail: str
+
+
+@dataclass(frozen=True)
+class Stalled:
+    kind: Literal["silence", "state"]
+    seconds: float
+    state: SessionState | None
+    explanation: str
+
+
+@dataclass(frozen=True)
+class Clamped:
+    reason: str  # "position" | "velocity" | "acceleration" | "non_finite"
+
+
+Event = StateChanged | QualityChanged | Dropped | Stalled | Clamped
+
+
+@dataclass
+class SessionConfig:
+    limits: JointLimits = field(default_factory=JointLimits.iiwa7)
+    framing: bool = False  # FRI 2.7 length + CRC framing
+    monitor_reply: Literal["echo", "header"] = "echo"
+    silence_after: float = 1.0  # s without datagrams before a Stalled("silence")
+    state_stall_after: float = 5.0  # s in IDLE/MONITORING_* before a Stalled("state")
+
+
+@dataclass
+class SessionStats:
+    received: int = 0
+    replies: int = 0
+    dropped: Counter[str] = field(default_factory=Counter)
+    clamped: Counter[str] = field(default_factory=Counter)
+
+
+class FriSession:
+    def __init__(
+        self, config: SessionConfig | None = None, follower: TrajectoryFollower | None = None
+    ) -> None:
+        self.config = config or SessionConfig()
+        self.codec = FriCodec(framing=self.config.framing)
+        self.guard = CommandGuard(self.config.limits)
+        self.follower = follower
+        self.stats = SessionStats()
+        self.state: SessionState | None = None
+        self.quality: Quality | None = None
+        self.last: MonitoringMessage | None = None
+        self.last_command: Array | None = None  # last jointPosition sent in COMMANDING_*
+        self._seq = 0  # own command sequence counter
+        self._rx_count = 0  # received non-IDLE messages since the last reply
+        self._last_rx: float | None = None
+        self._state_since: float | None = None
+        self._silence_reported = False
+        self._state_stall_reported = False
+        self._out: list[bytes] = []
+        self._events: list[Event] = []
+
+    def __repr__(self) -> str:
+        st = self.state.name if self.state is not None else "NO_DATA"
+        q = self.quality.name if self.quality is not None else "-"
+        return (
+            f"<FriSession {st} {q} rx={self.stats.received} tx={self.stats.replies} "
+            f"dropped={sum(self.stats.dropped.values())}>"
+        )
+
+    # -- input -----------------------------------------------------------------------------
+    def drop(self, reason: str, detail: str) -> None:
+        """Count and log a datagram the I/O layer rejected (e.g. from the wrong peer)."""
+        self.stats.dropped[reason] += 1
+        self._events.append(Dropped(reason, detail))
+
+    def receive_datagram(self, data: bytes, now: float) -> MonitoringMessage | None:
+        """Feed one datagram. Returns the decoded message, or None if it was dropped."""
+        try:
+            msg = self.codec.decode_monitoring(data)
+        except FriDecodeError as e:
+            self.drop(e.reason, e.detail)
+            log.debug("dropped datagram: %s", e)
+            return None
+        self.stats.received += 1
+        self._last_rx = now
+        self._silence_reported = False
+        self._track(msg, now)
+        self.last = msg
+        if self.follower is not None:
+            self.follower.observe(msg, self.last_command, now)
+        if msg.session_state is SessionState.IDLE:
+            return msg
+        self._rx_count += 1
+        n = msg.receive_multiplier if msg.receive_multiplier > 0 else 1
+        if self._rx_count >= n:
+            self._rx_count = 0
+            self._reply(msg, n, now)
+        return msg
+
+    def _track(self, msg: MonitoringMessage, now: float) -> None:
+        if msg.session_state is not self.state:
+            old, self.state = self.state, msg.session_state
+            self._state_since = now
+            self._state_stall_reported = False
+            self._events.append(StateChanged(old, msg.session_state, EXPLAIN_STATE[self.state]))
+            if self.state is SessionState.COMMANDING_WAIT:
+                self.last_command = None
+        if msg.quality is not self.quality:
+            old_q, self.quality = self.quality, msg.quality
+            self._events.append(QualityChanged(old_q, msg.quality, explain_quality(msg.quality)))
+
+    # -- replies ---------------------------------------------------------------------------
+    def _reply(self, msg: MonitoringMessage, n: int, now: float) -> None:
+        st = msg.session_state
+        q: Array | None = None
+        torque: Array | None = None
+        wrench: Array | None = None
+        if st in (SessionState.MONITORING_WAIT, SessionState.MONITORING_READY):
+            if self.config.monitor_reply == "echo":
+                q = msg.commanded_q if msg.commanded_q is not None else msg.measured_q
+        else:
+            mode = msg.client_command_mode or ClientCommandMode.POSITION
+            if st is SessionState.COMMANDING_WAIT or self.last_command is None:
+                q = self._mirror(msg)
+            else:
+                q = self._command(msg, n, now)
+            self.last_command = q
+            if mode is ClientCommandMode.TORQUE:
+                torque = np.zeros(7)
+            elif mode is ClientCommandMode.WRENCH:
+                wrench = np.zeros(6)
+        cmd = CommandMessage(
+            sequence_counter=self._seq,
+            reflected_sequence_counter=msg.sequence_counter,
+            joint_position=q,
+            joint_torque=torque,
+            wrench=wrench,
+        )
+        self._out.append(self.codec.encode_command(cmd))
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self.stats.replies += 1
+
+    def _mirror(self, msg: MonitoringMessage) -> Array | None:
+        """COMMANDING_WAIT (and the first ACTIVE reply): mirror the IPO position."""
+        ref = msg.ipo_q if msg.ipo_q is not None else msg.commanded_q
+        if ref is None:
+            ref = msg.measured_q
+        if ref is None:
+            self.drop("no_position", "commanding state without any joint position to mirror")
+            return None
+        self.guard.reset(ref)
+        return ref.copy()
+
+    def _command(self, msg: MonitoringMessage, n: int, now: float) -> Array:
+        dt = (msg.sample_time or 0.005) * n
+        current = self.guard.last
+        assert current is not None
+        want = None if self.follower is None else self.follower.desired(current, dt, now)
+        res = self.guard.step(want if want is not None else current, dt)
+        if res.clamped:
+            self.stats.clamped[res.reason] += 1
+            self._events.append(Clamped(res.reason))
+        return res.q
+
+    # -- output, events, timers ------------------------------------------------------------
+    def datagrams_to_send(self) -> list[bytes]:
+        out, self._out = self._out, []
+        return out
+
+    def events(self) -> list[Event]:
+        ev, self._events = self._events, []
+        return ev
+
+    def get_timer(self) -> float | None:
+        """When :meth:`handle_timer` should next run (None: nothing received yet)."""
+        if self._last_rx is None:
+            return None
+        t = self._last_rx + self.config.silence_after
+        if self._silence_reported:
+            t = self._last_rx + 1e9
+        if (
+            self._state_since is not None
+            and not self._state_stall_reported
+            and self.state
+            in (
+                SessionState.IDLE,
+                SessionState.MONITORING_WAIT,
+                SessionState.MONITORING_READY,
+            )
+        ):
+            t = min(t, self._state_since + self.config.state_stall_after)
+        return t
+
+    def handle_timer(self, now: float) -> None:
+        if self._last_rx is None:
+            return
+        silent = now - self._last_rx
+        if not self._silence_reported and silent >= self.config.silence_after:
+            self._silence_reported = True
+            self._events.append(Stalled("silence", silent, self.state, EXPLAIN_SILENCE))
+        if (
+            self._state_since is not None
+            and not self._state_stall_reported
+            and self.state
+            in (SessionState.IDLE, SessionState.MONITORING_WAIT, SessionState.MONITORING_READY)
+            and now - self._state_since >= self.config.state_stall_after
+        ):
+            self._state_stall_reported = True
+            self._events.append(
+                Stalled("state", now - self._state_since, self.state, EXPLAIN_STATE[self.state])
+            )

@@ -1,0 +1,77 @@
+"""Time-parameterised joint trajectories: sampled positions (and optionally velocities).
+
+``sample(t)`` interpolates piecewise cubic Hermite when velocities are given (C1: positions and
+velocities continuous), piecewise linear otherwise; before 0 it holds the first point and after
+the end the last. Pure numpy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+class TrajectoryError(ValueError):
+    """A trajectory that cannot be followed (shape, order of times, non-finite values)."""
+
+
+@dataclass(frozen=True, eq=False)
+class JointTrajectory:
+    times: Array  # (N,) s, strictly increasing, times[0] == 0
+    positions: Array  # (N, 7) rad
+    velocities: Array | None = None  # (N, 7) rad/s, or None for linear interpolation
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.times, dtype=np.float64)
+        p = np.asarray(self.positions, dtype=np.float64)
+        if t.ndim != 1 or t.shape[0] < 1:
+            raise TrajectoryError(f"times must be (N,) with N >= 1, got shape {t.shape}")
+        if p.shape != (t.shape[0], 7):
+            raise TrajectoryError(f"positions must be ({t.shape[0]}, 7), got {p.shape}")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p))):
+            raise TrajectoryError("times and positions must be finite")
+        if t[0] != 0.0:
+            raise TrajectoryError(f"times must start at 0, got {t[0]}")
+        if np.any(np.diff(t) <= 0):
+            raise TrajectoryError("times must be strictly increasing")
+        object.__setattr__(self, "times", t.copy())
+        object.__setattr__(self, "positions", p.copy())
+        if self.velocities is not None:
+            v = np.asarray(self.velocities, dtype=np.float64)
+            if v.shape != p.shape or not np.all(np.isfinite(v)):
+                raise TrajectoryError(f"velocities must be finite {p.shape}, got {v.shape}")
+            object.__setattr__(self, "velocities", v.copy())
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1])
+
+    def sample(self, t: float) -> tuple[Array, Array]:
+        """Position (7,) and velocity (7,) at time ``t`` (s from the start)."""
+        ts, ps = self.times, self.positions
+        if t <= 0.0 or ts.shape[0] == 1:
+            return ps[0].copy(), np.zeros(7)
+        if t >= ts[-1]:
+            return ps[-1].copy(), np.zeros(7)
+        i = int(np.searchsorted(ts, t, side="right")) - 1
+        h = ts[i + 1] - ts[i]
+        s = (t - ts[i]) / h
+        p0, p1 = ps[i], ps[i + 1]
+        if self.velocities is None:
+            return p0 + s * (p1 - p0), (p1 - p0) / h
+        m0, m1 = self.velocities[i] * h, self.velocities[i + 1] * h
+        s2, s3 = s * s, s * s * s
+        q = (
+            (2 * s3 - 3 * s2 + 1) * p0
+            + (s3 - 2 * s2 + s) * m0
+            + (-2 * s3 + 3 * s2) * p1
+            + (s3 - s2) * m1
+        )
+        dq = ((6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * p1) + (
+            3 * s2 - 2 * s
+        ) * m1
+        return q, dq / h
