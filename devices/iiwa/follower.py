@@ -100,7 +100,8 @@ class TrajectoryFollower:
 
     def heartbeat(self, now: float) -> None:
         """The trajectory's source is alive (e.g. the daemon's process, the operator's client)."""
-        self._heartbeat = now
+        if self._heartbeat is None or now > self._heartbeat:
+            self._heartbeat = now
 
     def request_stop(self, now: float, reason: str = "stop requested") -> None:
         if self.state is FollowerState.PENDING:

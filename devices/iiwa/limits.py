@@ -1,9 +1,8 @@
 """Joint limits of the LBR iiwa 7 R800 as the driver, guard and simulator use them.
 
-Position, velocity and torque limits come from the robot model (``devices.iiwa.model``, the one
-source of truth, spec section 11). The acceleration limits are not KUKA data: the spec quotes
-RobotLocomotion's estimate derived from the iiwa 14 (8.65 ... 13.17 rad/s^2); we use them as the
-guard's acceleration bound.
+All limits come from the robot model (``devices.iiwa.model``, the one source of truth, spec
+section 11). The acceleration limits are not KUKA data: the spec quotes RobotLocomotion's estimate
+derived from the iiwa 14 (8.65 ... 13.17 rad/s^2); the guard uses them as its acceleration bound.
 """
 
 from __future__ import annotations
@@ -13,18 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-# TEMPORARY until dev-iiwa-model lands: the spec's section 11 values; replaced by
-# ``from devices.iiwa.model import Q_MAX, Q_MIN, QD_MAX, TAU_MAX`` on merge.
-_DEG = np.pi / 180.0
-Q_MAX = np.array([170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 175.0]) * _DEG
-Q_MIN = -Q_MAX
-QD_MAX = np.array([98.0, 98.0, 100.0, 130.0, 140.0, 180.0, 180.0]) * _DEG
-TAU_MAX = np.array([176.0, 176.0, 110.0, 110.0, 110.0, 40.0, 40.0])
+from devices.iiwa.model import Q_MAX, Q_MIN, QD_MAX, QDD_MAX, TAU_MAX
 
 N_JOINTS = 7
-
-QDD_MAX: NDArray[np.float64] = np.array([8.65, 5.44, 5.69, 11.01, 11.78, 13.76, 13.17])
-"""rad/s^2, derived (not KUKA data), spec section 11."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,7 +33,7 @@ class JointLimits:
             q_min=np.asarray(Q_MIN, dtype=np.float64).copy(),
             q_max=np.asarray(Q_MAX, dtype=np.float64).copy(),
             qd_max=np.asarray(QD_MAX, dtype=np.float64).copy(),
-            qdd_max=QDD_MAX.copy(),
+            qdd_max=np.asarray(QDD_MAX, dtype=np.float64).copy(),
             tau_max=np.asarray(TAU_MAX, dtype=np.float64).copy(),
         )
 

@@ -176,10 +176,9 @@ def _joints_in(jv: Any, name: str) -> Array:
     values = list(jv.value)
     if len(values) != N_JOINTS:
         raise FriDecodeError("joint_count", f"{name} has {len(values)} values, expected 7")
-    arr = np.array(values, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
+    if not all(map(math.isfinite, values)):  # ~10x cheaper than numpy for 7 values
         raise FriDecodeError("non_finite", f"{name} has a non-finite value")
-    return arr
+    return np.array(values, dtype=np.float64)
 
 
 def _parse(cls: Any, data: bytes, what: str) -> Any:
@@ -196,11 +195,17 @@ def _parse(cls: Any, data: bytes, what: str) -> Any:
     return msg
 
 
+_ENUM_TABLES: dict[type[IntEnum], dict[int, IntEnum]] = {}
+
+
 def _enum(cls: type[IntEnum], value: int, name: str) -> Any:
-    try:
-        return cls(value)
-    except ValueError:
-        raise FriDecodeError("bad_enum", f"{name} = {value} is not a {cls.__name__}") from None
+    table = _ENUM_TABLES.get(cls)
+    if table is None:
+        table = _ENUM_TABLES[cls] = {int(e): e for e in cls}
+    member = table.get(value)
+    if member is None:
+        raise FriDecodeError("bad_enum", f"{name} = {value} is not a {cls.__name__}")
+    return member
 
 
 # -- monitoring ------------------------------------------------------------------------------

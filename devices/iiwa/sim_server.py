@@ -117,7 +117,7 @@ class SimulatorServer:
                 k += 1
                 continue
             while delayed and delayed[0][0] <= now:
-                self._send(heapq.heappop(delayed)[2])
+                self._send(heapq.heappop(delayed)[2], note=False)
             wake = deadline if not delayed else min(deadline, delayed[0][0])
             try:
                 r, _, _ = select.select([sock], [], [], max(0.0, wake - now))
@@ -126,11 +126,14 @@ class SimulatorServer:
             if r:
                 self._drain()
 
-    def _send(self, data: bytes) -> None:
+    def _send(self, data: bytes, note: bool = True) -> None:
         try:
             self._sock.sendto(data, self.client)
         except OSError as e:  # e.g. ECONNREFUSED from a previous ICMP: keep sending
             log.debug("simulator send failed: %s", e)
+        if note:
+            with self.lock:
+                self.sim.note_sent(time.monotonic())
 
     def _drain(self) -> None:
         while True:

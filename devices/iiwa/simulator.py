@@ -147,7 +147,10 @@ class ControllerSim:
         self._idle_left = 0
         self._last_tick: float | None = None
         self._prev_accepted: Array | None = None
+        self._prev_seq = 0  # monitoring seq the previous accepted command answered
         self.events: list[str] = []  # application-side log lines ("switched from X to Y")
+        self.command_log: list[tuple[float, Array]] | None = None  # set to [] to record
+        """(time, jointPosition) of every command accepted in COMMANDING_ACTIVE, if a list."""
 
     def __repr__(self) -> str:
         return (
@@ -196,6 +199,12 @@ class ControllerSim:
 
     def set_external_torque(self, tau: Array) -> None:
         self.external_torque = np.asarray(tau, dtype=np.float64).reshape(7).copy()
+
+    def note_sent(self, now: float) -> None:
+        """The I/O shell sent the last datagram at ``now`` (latency is measured from here)."""
+        last = (self._seq - 1) & 0xFFFFFFFF
+        if last in self._sent:
+            self._sent[last] = now
 
     @property
     def sending(self) -> bool:
@@ -252,7 +261,8 @@ class ControllerSim:
             else:
                 self._set_state(self.config.fallback, f"overlay aborted: quality {q.name}")
         if (
-            self.state is SessionState.MONITORING_READY
+            st is SessionState.MONITORING_READY  # at least one READY message went out
+            and self.state is SessionState.MONITORING_READY
             and self.overlay_requested
             and self.safety_state is SafetyState.NORMAL_OPERATION
         ):
@@ -349,6 +359,7 @@ class ControllerSim:
                 self._wait_ok += 1
                 if self._wait_ok >= self.config.wait_cycles:
                     self._prev_accepted = self.ipo.copy()
+                    self._prev_seq = cmd.reflected_sequence_counter
                     self._event("synchronised", "client synchronised")
             else:
                 self._wait_ok = 0
@@ -356,19 +367,22 @@ class ControllerSim:
                 return None
             self.stats.accepted += 1
             return cmd
-        violation = self._limit_violation(cmd.joint_position)
+        violation = self._limit_violation(cmd.joint_position, cmd.reflected_sequence_counter)
         if violation:
             self._safety_stop(violation)
             self._reject("limit_violation", violation)
             return None
         self.target = cmd.joint_position.copy()
         self._prev_accepted = self.target.copy()
+        self._prev_seq = cmd.reflected_sequence_counter
+        if self.command_log is not None:
+            self.command_log.append((now, self.target.copy()))
         if cmd.joint_torque is not None:
             self.commanded_torque = cmd.joint_torque.copy()
         self.stats.accepted += 1
         return cmd
 
-    def _limit_violation(self, q: Array) -> str:
+    def _limit_violation(self, q: Array, reflected: int) -> str:
         lim = self.config.limits
         bad = np.nonzero((q < lim.q_min) | (q > lim.q_max))[0]
         if bad.size:
@@ -378,7 +392,9 @@ class ControllerSim:
                 f"[{np.degrees(lim.q_min[j]):.1f}, {np.degrees(lim.q_max[j]):.1f}] deg"
             )
         if self._prev_accepted is not None:
-            v = np.abs(q - self._prev_accepted) / self.command_period
+            # elapsed time from the monitoring messages answered (lost commands widen it)
+            cycles = max(1, (reflected - self._prev_seq) & 0xFFFFFFFF)
+            v = np.abs(q - self._prev_accepted) / (cycles * self.send_period)
             vmax = lim.qd_max * (1 + self.config.velocity_tolerance) + 1e-12
             bad = np.nonzero(v > vmax)[0]
             if bad.size:
