@@ -9,7 +9,8 @@ command ``q0`` and its velocity ``v0 = (q0 - q_-1) / dt``, the next velocity ``v
 - ``|v - v0| <= qdd_max * dt`` (acceleration limit),
 - the braking bound toward each position limit at distance ``d``: the discrete stop sequence
   ``v, v - a dt, v - 2 a dt, ...`` travels ``v dt / 2 + v^2 / (2 a)`` after this step, so
-  ``v <= a (-dt/2 + sqrt(dt^2/4 + 2 d / a))``. That bound decreases by exactly ``a dt`` per step
+  ``v <= a (-dt/2 + sqrt(dt^2/4 + 2 d' / a))`` with ``d' = d - a dt^2 / 8`` (a stop that does
+  not end on a whole step). That bound decreases by exactly ``a dt`` per step
   along a full brake, so following it never needs more than the acceleration limit;
 
 then ``q = q0 + v dt`` (and a final clip into the position limits). When the constraints
@@ -38,7 +39,9 @@ class GuardResult:
 
 def braking_speed(distance: Array, accel: Array, dt: float) -> Array:
     """Largest speed from which a discrete brake at ``accel`` stops within ``distance`` (>= 0)."""
-    d = np.maximum(distance, 0.0)
+    # the a dt^2 / 8 term covers a stop that does not end on a whole step: the discrete
+    # sum v dt + sum_i (v - i a dt) dt peaks half a step past v / (a dt)
+    d = np.maximum(distance - accel * dt * dt / 8, 0.0)
     return accel * (-dt / 2 + np.sqrt(dt * dt / 4 + 2 * d / accel))
 
 
@@ -97,6 +100,9 @@ class CommandGuard:
                 v_t = np.zeros(7) if self._req is None else (req - self._req) / dt
                 gap = req - q0
                 slack = braking_speed(np.abs(gap), lim.qdd_max, dt)
+                # a gap under a dt^2 closes in one step and stops in the next within the limit
+                small = np.abs(gap) <= lim.qdd_max * dt * dt
+                slack = np.where(small, np.abs(gap) / dt, slack)
                 v_req = v_t + np.clip(v_req - v_t, -slack, slack)
                 self._req = req.copy()
         v = v_req.copy()
