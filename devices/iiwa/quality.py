@@ -2,20 +2,21 @@
 
 KUKA publishes no quality thresholds or timeouts (spec section 6). We follow the spec's proposal:
 
-- each command period (``receiveMultiplier`` x ``sendPeriod``) the controller expects one reply
-  whose ``reflectedSequenceCounter`` names a recent monitoring message, arriving within
-  ``on_time_fraction`` x ``sendPeriod`` of that message's send time, i.e. before the next send
-  ("on time");
-- over a sliding window of the last ``window`` expected replies (missing history counts as
-  missed, so quality starts POOR and needs ``window`` periods to rise):
-  EXCELLENT if >= 99 % on time and the latency jitter (standard deviation) < 0.25 T,
-  GOOD if >= 95 %, FAIR if >= 80 %, POOR otherwise.
+- the controller expects one reply per ``receiveMultiplier`` (N) monitoring messages; a reply
+  is "on time" if it arrives within ``on_time_fraction`` x ``sendPeriod`` of the send time of
+  the monitoring message it reflects (1.0: before the next send);
+- over a sliding window of the last ``window`` expected replies, i.e. the last ``window`` x N
+  monitoring messages (the newest ones, still within their on-time budget, are left out; history
+  before the session counts as missed, so quality starts POOR and needs ``window`` command
+  periods to rise): EXCELLENT if >= 99 % arrived on time and the latency jitter (standard
+  deviation) is < 0.25 T, GOOD if >= 95 %, FAIR if >= 80 %, POOR otherwise.
 
 Every threshold is a field of :class:`QualityConfig`. Pure and clock-free.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -34,31 +35,44 @@ class QualityConfig:
 
 
 class QualityModel:
-    def __init__(self, config: QualityConfig | None = None) -> None:
+    def __init__(self, config: QualityConfig | None = None, multiplier: int = 1) -> None:
         self.config = config or QualityConfig()
-        self._ok: deque[bool] = deque(maxlen=self.config.window)
+        self.multiplier = max(1, multiplier)
+        self._grace = max(1, math.ceil(self.config.on_time_fraction))
+        self._span = self.config.window * self.multiplier + self._grace
+        self._order: deque[int] = deque()  # sent seqs, oldest first
+        self._flags: dict[int, bool] = {}  # seq -> answered on time
+        self._answered = 0  # on-time answers among the judged (all but the newest) messages
         self._lat: deque[float] = deque(maxlen=self.config.window)
-        self._pending_ok = False
 
     def reset(self) -> None:
-        self._ok.clear()
+        self._order.clear()
+        self._flags.clear()
+        self._answered = 0
         self._lat.clear()
-        self._pending_ok = False
 
-    def reply(self, latency: float, send_period: float) -> None:
-        """A valid reply arrived ``latency`` s after the monitoring message it reflects."""
+    def sent(self, seq: int) -> None:
+        """A monitoring message went out (call before any reply to it can arrive)."""
+        self._order.append(seq)
+        self._flags[seq] = False
+        if len(self._order) > self._span and self._flags.pop(self._order.popleft()):
+            self._answered -= 1  # the oldest (judged) message leaves the window
+        if len(self._order) > self._grace:  # this one just left the grace period: judge it
+            self._answered += self._flags[self._order[-self._grace - 1]]
+
+    def reply(self, seq: int, latency: float, send_period: float) -> None:
+        """A valid reply to monitoring message ``seq`` arrived ``latency`` s after it was sent."""
+        if self._flags.get(seq) is not False:
+            return
         if latency <= self.config.on_time_fraction * send_period:
-            self._pending_ok = True
+            self._flags[seq] = True
             self._lat.append(latency)
-
-    def period_end(self) -> None:
-        """Close one command period: did it get an on-time reply?"""
-        self._ok.append(self._pending_ok)
-        self._pending_ok = False
+            if seq not in itertools.islice(reversed(self._order), self._grace):
+                self._answered += 1  # already judged: count it now
 
     @property
     def on_time_ratio(self) -> float:
-        return sum(self._ok) / self.config.window
+        return min(1.0, self._answered / self.config.window)
 
     @property
     def jitter(self) -> float:

@@ -20,7 +20,7 @@ State machine (our reading of section 5.3; timings and fallbacks are assumptions
     MONITORING_WAIT --quality>=GOOD--> MONITORING_READY
     MONITORING_READY --overlay requested--> COMMANDING_WAIT
     COMMANDING_WAIT --``wait_cycles`` consistent mirrored replies--> COMMANDING_ACTIVE
-    COMMANDING_* --quality<GOOD--> ``fallback`` (MONITORING_WAIT, or IDLE = session closed)
+    COMMANDING_* --quality<``abort_below`` (GOOD)--> ``fallback`` (MONITORING_WAIT, or IDLE)
     COMMANDING_* --end_overlay / safety stop--> MONITORING_READY
     any --close_session--> IDLE (``idle_messages`` datagrams, then silence)
 
@@ -85,7 +85,8 @@ class SimConfig:
     quality: QualityConfig = field(default_factory=QualityConfig)
     wait_cycles: int = 10  # consistent COMMANDING_WAIT replies before ACTIVE (assumption)
     mirror_tolerance: float = 1e-6  # rad: a COMMANDING_WAIT reply must mirror the IPO position
-    fallback: SessionState = SessionState.MONITORING_WAIT  # on quality < GOOD while commanding
+    abort_below: Quality = Quality.GOOD  # commanding ends when quality falls below this
+    fallback: SessionState = SessionState.MONITORING_WAIT  # ... and goes here (or IDLE)
     idle_messages: int = 10  # IDLE datagrams after close_session
     servo_tau: float = 0.01  # s, first-order servo lag
     position_noise: float = 1e-6  # rad (std) on measured joints
@@ -138,11 +139,10 @@ class ControllerSim:
         self.session_open = False
         self.overlay_requested = False
         self.stats = SimStats()
-        self._qm = QualityModel(c.quality)
+        self._qm = QualityModel(c.quality, c.receive_multiplier)
         self._seq = 0
         self._last_cmd_seq = 0
         self._sent: OrderedDict[int, float] = OrderedDict()  # seq -> send time
-        self._period_count = 0
         self._wait_ok = 0
         self._idle_left = 0
         self._last_tick: float | None = None
@@ -151,6 +151,7 @@ class ControllerSim:
         self.events: list[str] = []  # application-side log lines ("switched from X to Y")
         self.command_log: list[tuple[float, Array]] | None = None  # set to [] to record
         """(time, jointPosition) of every command accepted in COMMANDING_ACTIVE, if a list."""
+        self.reflected_log: list[int] | None = None  # set to [] to record reflected counters
 
     def __repr__(self) -> str:
         return (
@@ -221,12 +222,10 @@ class ControllerSim:
         if self.state is SessionState.IDLE:
             self._idle_left -= 1
         else:
-            self._period_count += 1
-            if self._period_count >= self.config.receive_multiplier:
-                self._period_count = 0
-                self._qm.period_end()
             self._update_quality()
         msg = self._monitoring(now, time.time() if wall is None else wall)
+        if msg.session_state is not SessionState.IDLE:
+            self._qm.sent(msg.sequence_counter)
         self._sent[msg.sequence_counter] = now
         while len(self._sent) > self.config.history:
             self._sent.popitem(last=False)
@@ -253,7 +252,10 @@ class ControllerSim:
             self._event("quality_good", f"quality {q.name}")
         elif st is SessionState.MONITORING_READY and not good:
             self._event("quality_poor", f"quality {q.name}")
-        elif st in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE) and not good:
+        elif (
+            st in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE)
+            and q < self.config.abort_below
+        ):
             self.overlay_requested = False
             self.target = self.q.copy()
             if self.config.fallback is SessionState.IDLE:
@@ -334,10 +336,12 @@ class ControllerSim:
             self._reject("unknown_reflected", f"reflects seq {cmd.reflected_sequence_counter}")
             return None
         self._last_cmd_seq = cmd.sequence_counter
+        if self.reflected_log is not None:
+            self.reflected_log.append(cmd.reflected_sequence_counter)
         latency = now - sent_at
         if self.stats.keep_latencies:
             self.stats.latencies.append(latency)
-        self._qm.reply(latency, self.send_period)  # on time = before the next send
+        self._qm.reply(cmd.reflected_sequence_counter, latency, self.send_period)
         st = self.state
         if st not in (SessionState.COMMANDING_WAIT, SessionState.COMMANDING_ACTIVE):
             self.stats.accepted += 1
