@@ -17,6 +17,7 @@ import heapq
 import logging
 import select
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -26,6 +27,7 @@ import numpy as np
 from devices.iiwa.simulator import ControllerSim
 
 log = logging.getLogger(__name__)
+_TIMESPEC = struct.Struct("@qq")  # struct timespec on 64-bit Linux
 
 
 class SimulatorServer:
@@ -55,6 +57,17 @@ class SimulatorServer:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind(bind)
         self._sock.setblocking(False)
+        # Kernel receive timestamps: a reply's latency must not include the time this thread
+        # waited for the GIL (the simulator may share a process with the daemon's event loop).
+        self._kernel_ts = False
+        so_ts = getattr(socket, "SO_TIMESTAMPNS", None)
+        if so_ts is not None:
+            try:
+                self._sock.setsockopt(socket.SOL_SOCKET, so_ts, 1)
+                self._kernel_ts = True
+            except OSError:
+                pass
+        self._so_ts = so_ts
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -138,13 +151,18 @@ class SimulatorServer:
     def _drain(self) -> None:
         while True:
             try:
-                data, _addr = self._sock.recvfrom(2048)
+                data, anc, _flags, _addr = self._sock.recvmsg(2048, 64)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as e:
                 log.debug("simulator recv failed: %s", e)
                 return
             now = time.monotonic()
+            for level, kind, payload in anc:
+                if level == socket.SOL_SOCKET and kind == self._so_ts and len(payload) >= 16:
+                    sec, nsec = _TIMESPEC.unpack_from(payload)
+                    # CLOCK_REALTIME -> monotonic; never later than the user-space reading
+                    now = min(now, sec + nsec * 1e-9 - (time.time() - time.monotonic()))
             if self.loss_in and self._rng.random() < self.loss_in:
                 self.dropped_in += 1
                 continue
