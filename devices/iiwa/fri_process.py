@@ -51,6 +51,7 @@ from devices.iiwa.trajectory import JointTrajectory
 log = logging.getLogger(__name__)
 
 _FOLLOWER_CODE = {s.value: i for i, s in enumerate(FollowerState)}
+_ZEROS = [0.0] * 7
 assert tuple(s.value for s in FollowerState) == ss.FOLLOWER_CODES
 
 
@@ -197,32 +198,29 @@ async def _child(
         m = s.last
         if m is None:
             return
-        d = shm.scratch()
-        d[ss.STAMP] = clock()
-        d[ss.SESSION] = int(m.session_state)
-        d[ss.QUALITY] = int(m.quality)
-        d[ss.SAFETY] = int(m.safety_state) if m.safety_state is not None else 0
-        d[ss.CONTROL] = int(m.control_mode) if m.control_mode is not None else 3
-        d[ss.CCMODE] = int(m.client_command_mode) if m.client_command_mode is not None else 0
-        d[ss.FOLLOWER] = _FOLLOWER_CODE[follower.state.value]
-        d[ss.GENERATION] = follower.generation
-        d[ss.PROGRESS] = follower.progress
-        for slot, arr in (
-            (ss.Q, m.measured_q),
-            (ss.TAU, m.measured_torque),
-            (ss.EXT, m.external_torque),
-        ):
-            d[slot : slot + 7] = 0.0 if arr is None else arr
-        if s.last_command is not None:
-            d[ss.HAS_CMD] = 1.0
-            d[ss.CMD : ss.CMD + 7] = s.last_command
-        else:
-            d[ss.HAS_CMD] = 0.0
         st = s.stats
-        d[ss.RX], d[ss.TX] = st.received, st.replies
-        d[ss.DROPPED], d[ss.CLAMPED] = sum(st.dropped.values()), sum(st.clamped.values())
-        d[ss.PERIOD] = m.send_period_ms or 0
-        shm.publish()
+        cmd = s.last_command
+        vals = [
+            clock(),
+            int(m.session_state),
+            int(m.quality),
+            int(m.safety_state) if m.safety_state is not None else 0,
+            int(m.control_mode) if m.control_mode is not None else 3,
+            int(m.client_command_mode) if m.client_command_mode is not None else 0,
+            _FOLLOWER_CODE[follower.state.value],
+            follower.generation,
+            follower.progress,
+            0.0 if cmd is None else 1.0,
+            st.received,
+            st.replies,
+            sum(st.dropped.values()),
+            sum(st.clamped.values()),
+            m.send_period_ms or 0,
+            0.0,  # spare
+        ]
+        for arr in (m.measured_q, m.measured_torque, m.external_torque, cmd):
+            vals.extend(_ZEROS if arr is None else arr.tolist())
+        shm.publish_values(vals)
         now_f = [follower.state.value, follower.fault]
         if now_f != last_follower:
             last_follower[:] = now_f

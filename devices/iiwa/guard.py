@@ -20,6 +20,7 @@ wins over velocity, velocity over acceleration. A non-finite request is held: th
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,7 +53,16 @@ class CommandGuard:
         self.limits = limits
         self._q: Array | None = None
         self._v: Array = np.zeros(7)
-        self._req: Array | None = None  # the previous request (its velocity is tracked)
+        self._req_l: list[float] | None = None  # the previous request (its velocity is tracked)
+        self._c = list(
+            zip(
+                limits.q_min.tolist(),
+                limits.q_max.tolist(),
+                limits.qd_max.tolist(),
+                limits.qdd_max.tolist(),
+                strict=True,
+            )
+        )
         self.clamp_count = 0
         self.hold_count = 0
 
@@ -71,66 +81,93 @@ class CommandGuard:
         """Synchronise to the robot's current command (e.g. the IPO position), at rest."""
         qa = np.asarray(q, dtype=np.float64).reshape(7)
         self._q = qa.copy()
-        self._req = None
+        self._req_l = None
         self._v = np.zeros(7) if v is None else np.asarray(v, dtype=np.float64).reshape(7).copy()
 
     def step(self, q_request: Array | None, dt: float) -> GuardResult:
-        """The command to send this period, as close to ``q_request`` as the limits allow."""
+        """The command to send this period, as close to ``q_request`` as the limits allow.
+
+        Per-joint scalar arithmetic: for 7 values it is several times cheaper than numpy, and
+        this runs in the FRI loop on every reply.
+        """
         if self._q is None:
             raise RuntimeError("CommandGuard.step before reset(): no reference position")
         if not dt > 0:
             raise ValueError(f"command period must be > 0, got {dt}")
-        lim = self.limits
-        q0, v0 = self._q, self._v
+        c = self._c
+        q0 = self._q.tolist()
+        v0 = self._v.tolist()
         reason = ""
-        if q_request is None:
-            self._req = None
-            v_req = np.zeros(7)
-        else:
-            req = np.asarray(q_request, dtype=np.float64).reshape(7)
-            if not np.all(np.isfinite(req)):
+        req: list[float] | None = None
+        if q_request is not None:
+            req = [float(x) for x in np.asarray(q_request, dtype=np.float64).reshape(7)]
+            if not all(map(math.isfinite, req)):
                 self.hold_count += 1
                 reason = "non_finite"
-                self._req = None
-                v_req = np.zeros(7)
+                req = None
+        prev_req = self._req_l if req is not None else None
+        acc_hit = vel_hit = pos_hit = False
+        q_out = [0.0] * 7
+        v_out = [0.0] * 7
+        dt2_8 = dt * dt / 8
+        for j in range(7):
+            qmin, qmax, vmax, a = c[j]
+            q0j, v0j = q0[j], v0[j]
+            if req is None:
+                v = 0.0
             else:
-                v_req = (req - q0) / dt
+                gap = req[j] - q0j
+                v = gap / dt
                 # approach the request without overshoot: beyond the request's own velocity,
                 # close the gap no faster than a brake at the acceleration limit allows
-                v_t = np.zeros(7) if self._req is None else (req - self._req) / dt
-                gap = req - q0
-                slack = braking_speed(np.abs(gap), lim.qdd_max, dt)
-                # a gap under a dt^2 closes in one step and stops in the next within the limit
-                small = np.abs(gap) <= lim.qdd_max * dt * dt
-                slack = np.where(small, np.abs(gap) / dt, slack)
-                v_req = v_t + np.clip(v_req - v_t, -slack, slack)
-                self._req = req.copy()
-        v = v_req.copy()
-        # acceleration
-        lo_a, hi_a = v0 - lim.qdd_max * dt, v0 + lim.qdd_max * dt
-        v_acc = np.clip(v, lo_a, hi_a)
-        if not reason and np.any(v_acc != v):
-            reason = "acceleration"
-        v = v_acc
-        # velocity
-        v_vel = np.clip(v, -lim.qd_max, lim.qd_max)
-        if not reason and np.any(v_vel != v):
-            reason = "velocity"
-        v = v_vel
-        # position (braking bound toward each limit)
-        up = braking_speed(lim.q_max - q0, lim.qdd_max, dt)
-        down = braking_speed(q0 - lim.q_min, lim.qdd_max, dt)
-        v_pos = np.clip(v, -down, up)
-        if not reason and np.any(v_pos != v):
-            reason = "position"
-        v = v_pos
-        q = q0 + v * dt
-        # rounding guard; a joint already outside its limits (tightened limits) has a zero
-        # braking bound outward and moves back inside no faster than the other bounds allow
-        inside = (q0 >= lim.q_min) & (q0 <= lim.q_max)
-        q = np.where(inside, np.clip(q, lim.q_min, lim.q_max), q)
-        v = (q - q0) / dt
+                vt = 0.0 if prev_req is None else (req[j] - prev_req[j]) / dt
+                agap = abs(gap)
+                # a gap under a dt^2 closes in one step and stops in the next within a
+                slack = agap / dt if agap <= a * dt * dt else _brake(agap, a, dt, dt2_8)
+                v = vt + min(max(v - vt, -slack), slack)
+            # acceleration
+            lo, hi = v0j - a * dt, v0j + a * dt
+            if v < lo or v > hi:
+                v = lo if v < lo else hi
+                acc_hit = True
+            # velocity
+            if v < -vmax or v > vmax:
+                v = -vmax if v < -vmax else vmax
+                vel_hit = True
+            # position: braking bound toward each limit
+            up = _brake(qmax - q0j, a, dt, dt2_8)
+            down = _brake(q0j - qmin, a, dt, dt2_8)
+            if v > up or v < -down:
+                v = up if v > up else -down
+                pos_hit = True
+            q = q0j + v * dt
+            # rounding guard; a joint already outside its limits (tightened limits) has a zero
+            # braking bound outward and moves back inside no faster than the other bounds allow
+            if qmin <= q0j <= qmax:
+                q = min(max(q, qmin), qmax)
+            q_out[j] = q
+            v_out[j] = (q - q0j) / dt
+        if not reason:
+            reason = (
+                "acceleration"
+                if acc_hit
+                else "velocity"
+                if vel_hit
+                else "position"
+                if pos_hit
+                else ""
+            )
         if reason and reason != "non_finite":
             self.clamp_count += 1
-        self._q, self._v = q, v
-        return GuardResult(q=q.copy(), clamped=bool(reason), reason=reason)
+        self._req_l = req
+        self._q = np.array(q_out)
+        self._v = np.array(v_out)
+        return GuardResult(q=self._q.copy(), clamped=bool(reason), reason=reason)
+
+
+def _brake(distance: float, a: float, dt: float, dt2_8: float) -> float:
+    """Scalar :func:`braking_speed`."""
+    d = distance - a * dt2_8
+    if d <= 0.0:
+        return 0.0
+    return a * (-dt / 2 + math.sqrt(dt * dt / 4 + 2 * d / a))

@@ -167,9 +167,10 @@ def _joints_out(values: Sequence[float] | Array, name: str) -> list[float]:
     arr = np.asarray(values, dtype=np.float64)
     if arr.shape != (N_JOINTS,):
         raise FriLocalError(f"{name} needs exactly {N_JOINTS} values, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise FriLocalError(f"{name} has a non-finite value: {arr.tolist()}")
-    return [float(v) for v in arr]
+    out: list[float] = arr.tolist()
+    if not all(map(math.isfinite, out)):
+        raise FriLocalError(f"{name} has a non-finite value: {out}")
+    return out
 
 
 def _joints_in(jv: Any, name: str) -> Array:
@@ -196,6 +197,7 @@ def _parse(cls: Any, data: bytes, what: str) -> Any:
 
 
 _ENUM_TABLES: dict[type[IntEnum], dict[int, IntEnum]] = {}
+_DRIVE_CACHE: dict[tuple[int, ...], tuple[Any, ...]] = {}
 
 
 def _enum(cls: type[IntEnum], value: int, name: str) -> Any:
@@ -239,7 +241,13 @@ def decode_monitoring(data: bytes) -> MonitoringMessage:
             raise FriDecodeError(
                 "joint_count", f"driveState has {len(ri.driveState)} values, expected 7"
             )
-        fields["drive_states"] = tuple(_enum(DriveState, d, "driveState") for d in ri.driveState)
+        raw = tuple(ri.driveState)
+        ds = _DRIVE_CACHE.get(raw)
+        if ds is None:  # the 7 drive states rarely change: decode each combination once
+            ds = tuple(_enum(DriveState, d, "driveState") for d in raw)
+            if len(_DRIVE_CACHE) < 64:
+                _DRIVE_CACHE[raw] = ds
+        fields["drive_states"] = ds
         if ri.HasField("operationMode"):
             fields["operation_mode"] = _enum(OperationMode, ri.operationMode, "operationMode")
         if ri.HasField("controlMode"):

@@ -107,6 +107,12 @@ class SharedState:
         self._data[:] = self._scratch
         self._seq[0] += np.uint64(1)  # even: consistent
 
+    def publish_values(self, values: list[float]) -> None:
+        """Publish a whole state given as ``N_SLOTS`` floats in slot order (one copy)."""
+        self._seq[0] += np.uint64(1)
+        self._data[:] = values
+        self._seq[0] += np.uint64(1)
+
     def read_raw(self, retries: int = 100) -> Array | None:
         for _ in range(retries):
             s1 = int(self._seq[0])

@@ -7,7 +7,8 @@ the end the last. Pure numpy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import bisect
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,6 +25,10 @@ class JointTrajectory:
     times: Array  # (N,) s, strictly increasing, times[0] == 0
     positions: Array  # (N, 7) rad
     velocities: Array | None = None  # (N, 7) rad/s, or None for linear interpolation
+    _coef: list[tuple[Array, Array, Array, Array]] = field(
+        default_factory=list, init=False, repr=False
+    )
+    _times_l: list[float] = field(default_factory=list, init=False, repr=False)
 
     def __post_init__(self) -> None:
         t = np.asarray(self.times, dtype=np.float64)
@@ -45,6 +50,7 @@ class JointTrajectory:
             if v.shape != p.shape or not np.all(np.isfinite(v)):
                 raise TrajectoryError(f"velocities must be finite {p.shape}, got {v.shape}")
             object.__setattr__(self, "velocities", v.copy())
+        self._segments()
 
     @property
     def duration(self) -> float:
@@ -57,21 +63,27 @@ class JointTrajectory:
             return ps[0].copy(), np.zeros(7)
         if t >= ts[-1]:
             return ps[-1].copy(), np.zeros(7)
-        i = int(np.searchsorted(ts, t, side="right")) - 1
-        h = ts[i + 1] - ts[i]
-        s = (t - ts[i]) / h
-        p0, p1 = ps[i], ps[i + 1]
-        if self.velocities is None:
-            return p0 + s * (p1 - p0), (p1 - p0) / h
-        m0, m1 = self.velocities[i] * h, self.velocities[i + 1] * h
-        s2, s3 = s * s, s * s * s
-        q = (
-            (2 * s3 - 3 * s2 + 1) * p0
-            + (s3 - 2 * s2 + s) * m0
-            + (-2 * s3 + 3 * s2) * p1
-            + (s3 - s2) * m1
-        )
-        dq = ((6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * m0 + (-6 * s2 + 6 * s) * p1) + (
-            3 * s2 - 2 * s
-        ) * m1
-        return q, dq / h
+        i = bisect.bisect_right(self._times_l, t) - 1
+        h = self._times_l[i + 1] - self._times_l[i]
+        s = (t - self._times_l[i]) / h
+        c0, c1, c2, c3 = self._coef[i]  # q(s) = c0 + c1 s + c2 s^2 + c3 s^3 on this segment
+        q = c0 + s * (c1 + s * (c2 + s * c3))
+        dq = (c1 + s * (2.0 * c2 + s * (3.0 * c3))) / h
+        return q, dq
+
+    def _segments(self) -> None:
+        """Per-segment cubic coefficients (Hermite, or linear when no velocities)."""
+        ts, ps = self.times, self.positions
+        coef = []
+        for i in range(ts.shape[0] - 1):
+            h = ts[i + 1] - ts[i]
+            p0, p1 = ps[i], ps[i + 1]
+            if self.velocities is None:
+                z = np.zeros(7)
+                coef.append((p0, p1 - p0, z, z))
+                continue
+            m0, m1 = self.velocities[i] * h, self.velocities[i + 1] * h
+            # Hermite basis expanded in s
+            coef.append((p0, m0, 3 * (p1 - p0) - 2 * m0 - m1, 2 * (p0 - p1) + m0 + m1))
+        object.__setattr__(self, "_coef", coef)
+        object.__setattr__(self, "_times_l", ts.tolist())
