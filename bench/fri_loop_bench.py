@@ -18,6 +18,7 @@ Budgets (issue 4): at 5 ms, zero missed replies and p99.9 < 1 ms; at 1 ms, p99 <
     python bench/fri_loop_bench.py            # 60 s per period
     python bench/fri_loop_bench.py --quick    # short runs, under 30 s in all
     python bench/fri_loop_bench.py --rt 80    # SCHED_FIFO for the FRI process and simulator
+    python bench/fri_loop_bench.py --nice-worker 10   # the CPU job at a lower priority
 """
 
 from __future__ import annotations
@@ -48,8 +49,10 @@ def _free_udp_port() -> int:
 
 
 # -- the daemon process --------------------------------------------------------------------------
-def _cpu_job(seconds: float) -> None:
+def _cpu_job(seconds: float, nice: int) -> None:
     """A CPU-heavy job in the daemon's worker process (pure Python, holds its own GIL)."""
+    if nice:
+        os.nice(nice)
     end = time.monotonic() + seconds
     x = 0
     while time.monotonic() < end:
@@ -78,7 +81,9 @@ async def _daemon_main(args: argparse.Namespace) -> None:
         overrides["devices.iiwa.realtime_priority"] = args.rt
     d = Daemon(load_config(None, overrides))
     await d.start()
-    worker = mp.get_context("spawn").Process(target=_cpu_job, args=(args.duration + 30,))
+    worker = mp.get_context("spawn").Process(
+        target=_cpu_job, args=(args.duration + 30, args.nice_worker)
+    )
     worker.start()
     print(f"PORT {d.port}", flush=True)
     svc = d.devices["iiwa"]
@@ -106,7 +111,9 @@ async def _daemon_main(args: argparse.Namespace) -> None:
         loop.remove_reader(sys.stdin.fileno())
     finally:
         worker.terminate()
+        t_stop = time.monotonic()
         await d.stop()
+        print(f"daemon stopped in {time.monotonic() - t_stop:.2f} s", file=sys.stderr)
 
 
 # -- the HMD clients ---------------------------------------------------------------------------
@@ -144,12 +151,14 @@ async def _clients(port: int, duration: float) -> dict[str, int]:
 
 
 # -- one run -------------------------------------------------------------------------------------
-def run_one(period_ms: int, duration: float, rt: int | None, warmup: float) -> dict[str, Any]:
+def run_one(
+    period_ms: int, duration: float, rt: int | None, warmup: float, nice_worker: int
+) -> dict[str, Any]:
     fri_port = _free_udp_port()
     py = sys.executable
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     daemon_cmd = [py, __file__, "--role", "daemon", "--fri-port", str(fri_port)]
-    daemon_cmd += ["--duration", str(duration + warmup)]
+    daemon_cmd += ["--duration", str(duration + warmup), "--nice-worker", str(nice_worker)]
     if rt:
         daemon_cmd += ["--rt", str(rt)]
     daemon = subprocess.Popen(
@@ -184,6 +193,7 @@ def run_one(period_ms: int, duration: float, rt: int | None, warmup: float) -> d
         try:
             daemon.wait(timeout=20)
         except subprocess.TimeoutExpired:
+            print("bench: the daemon did not stop within 20 s; killed", file=sys.stderr)
             daemon.kill()
 
 
@@ -192,6 +202,7 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="short runs, under 30 s in all")
     ap.add_argument("--duration", type=float, default=None, help="s per period (default 60)")
     ap.add_argument("--rt", type=int, default=None, help="SCHED_FIFO priority for FRI + sim")
+    ap.add_argument("--nice-worker", type=int, default=0, help="nice value of the CPU job")
     ap.add_argument("--role", default="bench", help=argparse.SUPPRESS)
     ap.add_argument("--fri-port", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -202,7 +213,7 @@ def main() -> int:
     warmup = 1.5 if args.quick else 3.0
     results = {}
     for period in (5, 1):
-        results[period] = run_one(period, duration, args.rt, warmup)
+        results[period] = run_one(period, duration, args.rt, warmup, args.nice_worker)
     print(f"FRI reply latency, {duration:g} s per run, daemon busy (4 x 60 Hz HMD + CPU job)")
     print(
         f"{'period':>7} {'replies':>8} {'missed':>7} {'late':>5} {'p50 ms':>8} "
@@ -230,6 +241,7 @@ def main() -> int:
         "ok": bool(ok5 and ok1),
         "duration_s": duration,
         "rt_priority": args.rt,
+        "nice_worker": args.nice_worker,
         "p50_5ms": r5.get("p50_ms"),
         "p99_5ms": r5.get("p99_ms"),
         "p999_5ms": r5.get("p999_ms"),
