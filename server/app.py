@@ -11,11 +11,13 @@ import logging
 import time
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as dist_version
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
+from protocol.errors import ErrorCode, ProtocolError
 from protocol.messages import HmdPose, LeaseState
 from protocol.topics import (
     TOPICS,
@@ -57,7 +59,7 @@ class Daemon:
         self.frames = FrameGraph(self.clock)
         self.hub = Hub(self.clock)
         self.simulated = self.config.simulated
-        self.world: SimWorld | None = SimWorld.default() if self.simulated else None
+        self.world: SimWorld | None = self._make_world() if self.simulated else None
         self.sessions: dict[str, ClientSession] = {}
         self.lease_holder: ClientSession | None = None
         self.devices: dict[str, DeviceService] = {}
@@ -69,11 +71,23 @@ class Daemon:
         self._started = 0.0
         self._stopped = asyncio.Event()
         self._ratelog = RateLimitedLog(log)
+        self.event_handlers: dict[str, list[Callable[[dict[str, Any]], None]]] = {}
         self.port = 0
 
     def __repr__(self) -> str:
         state = "stopping" if self.stopping else ("running" if self._server else "new")
-        return f"<Daemon {self.config.server.host}:{self.port} {state} clients={len(self.sessions)}>"
+        return (
+            f"<Daemon {self.config.server.host}:{self.port} {state} clients={len(self.sessions)}>"
+        )
+
+    @staticmethod
+    def _make_world() -> SimWorld:
+        """The simulated world, with the iiwa's kinematics placing the instrument marker."""
+        from devices.iiwa.model import forward_kinematics
+
+        world = SimWorld.default()
+        world.fk = forward_kinematics
+        return world
 
     # -- life cycle ----------------------------------------------------------------------------
     async def start(self) -> None:
@@ -90,8 +104,13 @@ class Daemon:
             self._tasks.append(asyncio.create_task(self._sim_loop(), name="sim"))
         log.info(
             "ramsd listening",
-            **kv(host=cfg.host, port=self.port, protocol=VERSION, simulated=self.simulated,
-                 devices=",".join(sorted(self.devices)) or "none"),
+            **kv(
+                host=cfg.host,
+                port=self.port,
+                protocol=VERSION,
+                simulated=self.simulated,
+                devices=",".join(sorted(self.devices)) or "none",
+            ),
         )
 
     async def _start_devices(self) -> None:
@@ -111,6 +130,7 @@ class Daemon:
                 log=logging.getLogger(f"ramsd.{name}"),
                 data_dir=self.config.data_dir,
                 clock=self.clock,
+                on_event=self.on_device_event,
             )
             try:
                 await service.start(ctx)
@@ -197,7 +217,12 @@ class Daemon:
         if old is not None and old is not s:
             log.warning(
                 "control lease taken by force",
-                **kv(by=s.client, session=s.session_id, from_client=old.client, from_session=old.session_id),
+                **kv(
+                    by=s.client,
+                    session=s.session_id,
+                    from_client=old.client,
+                    from_session=old.session_id,
+                ),
             )
             old.send(LeaseState(held=False, holder=s.client))
         else:
@@ -220,9 +245,28 @@ class Daemon:
         try:
             msg = spec.model.model_validate({**body, "seq": self.hub.next_seq(topic)})
         except ValidationError as e:
-            self._ratelog.warning(f"invalid:{topic}", "device published an invalid sample", topic=topic, error=str(e).splitlines()[0:3])
+            self._ratelog.warning(
+                f"invalid:{topic}",
+                "device published an invalid sample",
+                topic=topic,
+                error=str(e).splitlines()[0:3],
+            )
             return
         self.hub.publish(msg)
+
+    def add_event_handler(self, source: str, handler: Callable[[dict[str, Any]], None]) -> None:
+        """Hand a device's events (e.g. clicker ``select_target``) to a pipeline."""
+        self.event_handlers.setdefault(source, []).append(handler)
+
+    def on_device_event(self, source: str, event: dict[str, Any]) -> None:
+        handlers = self.event_handlers.get(source, [])
+        if not handlers:
+            log.debug("device event with no pipeline attached", **kv(source=source, **event))
+        for handler in handlers:
+            try:
+                handler(event)
+            except Exception:
+                log.exception("event handler failed", **kv(source=source))
 
     def topic_available(self, name: str) -> bool:
         return not TOPICS[name].simulated_only or self.simulated
@@ -251,9 +295,9 @@ class Daemon:
 
     def on_hmd_pose(self, s: ClientSession, msg: HmdPose) -> None:
         if msg.head.frame != "W":
-            from protocol.errors import ErrorCode, ProtocolError
-
-            raise ProtocolError(ErrorCode.invalid_pose, f"head pose must be in frame 'W', not {msg.head.frame!r}")
+            raise ProtocolError(
+                ErrorCode.invalid_pose, f"head pose must be in frame 'W', not {msg.head.frame!r}"
+            )
         T_W_H = matrix_of(msg.head)
         now = self.clock()
         self.frames.set("W", "H", T_W_H, stamp=now, source=f"hmd:{s.client}")
@@ -270,7 +314,9 @@ class Daemon:
                 continue
             dev = self.devices.get(name)
             if dev is None:
-                st = DeviceStatus(state="unavailable", ok=False, detail=self.device_faults.get(name, ""))
+                st = DeviceStatus(
+                    state="unavailable", ok=False, detail=self.device_faults.get(name, "")
+                )
             else:
                 try:
                     st = dev.status()
@@ -278,8 +324,13 @@ class Daemon:
                     st = DeviceStatus(state="fault", ok=False, detail=f"status() failed: {e}")
             out.append(
                 DeviceHealth(
-                    name=name, state=st.state, ok=st.ok, simulated=mode == "simulated",
-                    rate_hz=st.rate_hz, detail=st.detail, counters=st.counters,
+                    name=name,
+                    state=st.state,
+                    ok=st.ok,
+                    simulated=mode == "simulated",
+                    rate_hz=st.rate_hz,
+                    detail=st.detail,
+                    counters=st.counters,
                 )
             )
         return out
@@ -295,8 +346,12 @@ class Daemon:
             devices=self.device_health(),
             clients=[
                 ClientInfo(
-                    session_id=s.session_id, client=s.client, role=s.role.value,
-                    lease=s.has_lease, address=s.address, topics=sorted(s.subs),
+                    session_id=s.session_id,
+                    client=s.client,
+                    role=s.role.value,
+                    lease=s.has_lease,
+                    address=s.address,
+                    topics=sorted(s.subs),
                 )
                 for s in self.sessions.values()
             ],
