@@ -236,3 +236,17 @@ def test_quality_model_counts_one_reply_per_multiplier_period_and_late_judgement
             qm.reply(seq - 1, 0.009, T)  # answers the previous message, 1.8 periods late
     assert qm.on_time_ratio == 1.0
     assert qm.quality(T) >= Quality.GOOD
+
+
+def test_external_torque_hooks_show_in_measured_and_external_torque() -> None:
+    cfg = SimConfig(torque_noise=0.0)
+    sim = ControllerSim(cfg, q0=Q0, gravity=IiwaModel().gravity)
+    sim.open_session(0.0)
+    sim.set_external_torque(np.array([0, 0, 0, 5.0, 0, 0, 0]))
+    sim.external_torque_hook = lambda now: np.array([0, 1.0, 0, 0, 0, 0, 0]) * now
+    m = decode_monitoring(sim.tick(2.0) or b"")
+    assert m.external_torque is not None and m.measured_torque is not None
+    np.testing.assert_allclose(m.external_torque, [0, 2.0, 0, 5.0, 0, 0, 0])
+    np.testing.assert_allclose(
+        m.measured_torque, IiwaModel().gravity(Q0) + m.external_torque, atol=1e-9
+    )
