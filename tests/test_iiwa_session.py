@@ -178,3 +178,23 @@ def test_silence_and_state_stall_timers() -> None:
     assert ev.state is S.MONITORING_READY and "overlay motion" in ev.explanation
     s.handle_timer(20.0)
     assert s.events() == []  # each stall reported once
+
+
+def test_new_commanding_phase_starts_from_the_robot_not_an_old_command() -> None:
+    lim = JointLimits.iiwa7()
+    fol = TrajectoryFollower(lim)
+    s = FriSession(follower=fol)
+    s.receive_datagram(mon(0, S.COMMANDING_WAIT), 0.0)
+    fol.start(JointTrajectory(np.array([0.0, 0.2]), np.vstack([Q, Q + 0.05])), 0.0)
+    for seq in range(1, 100):
+        s.receive_datagram(mon(seq, S.COMMANDING_ACTIVE), seq * 0.005)
+    assert fol.state.value == "done"
+    s.receive_datagram(mon(100, S.MONITORING_READY), 0.5)
+    elsewhere = Q - 0.3  # the robot was moved (e.g. hand-guided) meanwhile
+    s.datagrams_to_send()
+    # straight to ACTIVE (the SDK allows it): mirror the robot's IPO position, then hold it
+    for seq in range(101, 110):
+        s.receive_datagram(mon(seq, S.COMMANDING_ACTIVE, ipo_q=elsewhere), seq * 0.005)
+        cmd = decode_command(s.datagrams_to_send()[0])
+        assert cmd.joint_position is not None
+        np.testing.assert_allclose(cmd.joint_position, elsewhere, atol=1e-12)

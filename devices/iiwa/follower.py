@@ -113,6 +113,8 @@ class TrajectoryFollower:
     # -- called by the session -------------------------------------------------------------
     def observe(self, msg: MonitoringMessage, last_command: Array | None, now: float) -> None:
         """Fault checks on every monitoring message."""
+        if msg.session_state is not SessionState.COMMANDING_ACTIVE:
+            self._hold = None  # a later commanding phase holds where the robot is then
         if self.state not in (FollowerState.FOLLOWING, FollowerState.STOPPING):
             if self.state is FollowerState.PENDING and self.stale_after is not None:
                 self._check_stale(now)

@@ -203,7 +203,12 @@ class FriSession:
             self._state_since = now
             self._state_stall_reported = False
             self._events.append(StateChanged(old, msg.session_state, EXPLAIN_STATE[self.state]))
-            if self.state is SessionState.COMMANDING_WAIT:
+            if not (
+                old is SessionState.COMMANDING_WAIT
+                and msg.session_state is SessionState.COMMANDING_ACTIVE
+            ):
+                # a new commanding phase starts from the robot's position, never from an old
+                # command (the SDK lets a controller jump straight to COMMANDING_ACTIVE)
                 self.last_command = None
         if msg.quality is not self.quality:
             old_q, self.quality = self.quality, msg.quality
