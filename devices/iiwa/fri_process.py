@@ -244,36 +244,64 @@ async def _child(
     loop = asyncio.get_running_loop()
     done = loop.create_future()
 
-    def on_cmd() -> None:
-        try:
-            while conn.poll():
-                msg = conn.recv()
-                kind = msg[0]
-                if kind == "execute":
-                    _, times, pos, vel, now = msg
-                    try:
-                        follower.start(JointTrajectory(times, pos, vel), now)
-                        out.put(("reply", "execute", follower.generation, ""))
-                    except (ValueError, RuntimeError) as e:
-                        out.put(("reply", "execute", -1, str(e)))
-                elif kind == "stop":
-                    follower.request_stop(clock(), msg[1])
-                elif kind == "shutdown" and not done.done():
-                    done.set_result(None)
-        except (EOFError, OSError):  # the daemon is gone: stop commanding, end
-            if follower.active:
-                follower.request_stop(clock(), "the daemon went away")
-            if not done.done():
-                done.set_result(None)
+    def on_cmd(msg: tuple[Any, ...]) -> None:
+        kind = msg[0]
+        if kind == "execute":
+            _, times, pos, vel, now = msg
+            try:
+                follower.start(JointTrajectory(times, pos, vel), now)
+                out.put(("reply", "execute", follower.generation, ""))
+            except (ValueError, RuntimeError) as e:
+                out.put(("reply", "execute", -1, str(e)))
+        elif kind == "stop":
+            follower.request_stop(clock(), msg[1])
+        elif kind == "shutdown" and not done.done():
+            done.set_result(None)
+
+    def on_eof() -> None:  # the daemon is gone: stop commanding, end
+        if follower.active:
+            follower.request_stop(clock(), "the daemon went away")
+        if not done.done():
+            done.set_result(None)
 
     await driver.start()
-    loop.add_reader(conn.fileno(), on_cmd)
+    start_pipe_reader(conn, loop, on_cmd, on_eof, "fri-commands")
     out.put(("ready", driver.address))
     try:
         await done
     finally:
-        loop.remove_reader(conn.fileno())
         await driver.stop()
+
+
+def start_pipe_reader(
+    conn: Connection,
+    loop: asyncio.AbstractEventLoop,
+    on_msg: Callable[[Any], None],
+    on_eof: Callable[[], None],
+    name: str,
+) -> threading.Thread:
+    """Read ``conn`` in a thread (blocking) and hand each message to ``loop``.
+
+    Not ``loop.add_reader``: uvloop makes a watched fd non-blocking, and a pickled trajectory
+    larger than the pipe buffer then fails half-read. The thread sleeps in ``recv`` (GIL free).
+    """
+
+    def run() -> None:
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                with contextlib.suppress(RuntimeError):  # the loop may be closed already
+                    loop.call_soon_threadsafe(on_eof)
+                return
+            try:
+                loop.call_soon_threadsafe(on_msg, msg)
+            except RuntimeError:
+                return
+
+    t = threading.Thread(target=run, name=name, daemon=True)
+    t.start()
+    return t
 
 
 class FriClientProcess:
@@ -318,27 +346,18 @@ class FriClientProcess:
         )
         self._proc.start()
         child.close()
-        loop.add_reader(parent.fileno(), self._on_readable)
+        start_pipe_reader(parent, loop, self._handle, self._on_eof, "fri-events-reader")
         try:
             self.address = await asyncio.wait_for(self._ready, timeout)
         except BaseException:
             await self.stop()
             raise
 
-    def _on_readable(self) -> None:
-        conn = self._conn
-        if conn is None:
-            return
-        try:
-            while conn.poll():
-                self._handle(conn.recv())
-        except (EOFError, OSError):
-            assert self._loop is not None
-            self._loop.remove_reader(conn.fileno())
-            if self._ready is not None and not self._ready.done():
-                self._ready.set_exception(RuntimeError("FRI process ended before it was ready"))
-            if self.on_event is not None:
-                self.on_event({"kind": "process_exit", "explanation": "the FRI process ended"})
+    def _on_eof(self) -> None:
+        if self._ready is not None and not self._ready.done():
+            self._ready.set_exception(RuntimeError("FRI process ended before it was ready"))
+        if self.on_event is not None:
+            self.on_event({"kind": "process_exit", "explanation": "the FRI process ended"})
 
     def _handle(self, msg: tuple[Any, ...]) -> None:
         kind = msg[0]
@@ -391,9 +410,6 @@ class FriClientProcess:
                 await asyncio.to_thread(proc.join, 2.0)
             self._proc = None
         if self._conn is not None:
-            if self._loop is not None:
-                with contextlib.suppress(Exception):
-                    self._loop.remove_reader(self._conn.fileno())
             self._conn.close()
             self._conn = None
         if self._shm is not None:
