@@ -244,12 +244,24 @@ async def _child(
     loop = asyncio.get_running_loop()
     done = loop.create_future()
 
+    def prepare(msg: tuple[Any, ...]) -> tuple[Any, ...]:
+        """In the reader thread: build the trajectory off the FRI loop."""
+        if msg[0] != "execute":
+            return msg
+        _, times, pos, vel, now = msg
+        try:
+            return ("execute", JointTrajectory(times, pos, vel), now)
+        except ValueError as e:
+            return ("execute", e, now)
+
     def on_cmd(msg: tuple[Any, ...]) -> None:
         kind = msg[0]
         if kind == "execute":
-            _, times, pos, vel, now = msg
+            _, traj, now = msg
             try:
-                follower.start(JointTrajectory(times, pos, vel), now)
+                if isinstance(traj, Exception):
+                    raise traj
+                follower.start(traj, now)
                 out.put(("reply", "execute", follower.generation, ""))
             except (ValueError, RuntimeError) as e:
                 out.put(("reply", "execute", -1, str(e)))
@@ -265,7 +277,7 @@ async def _child(
             done.set_result(None)
 
     await driver.start()
-    start_pipe_reader(conn, loop, on_cmd, on_eof, "fri-commands")
+    start_pipe_reader(conn, loop, on_cmd, on_eof, "fri-commands", prepare)
     out.put(("ready", driver.address))
     try:
         await done
@@ -279,6 +291,7 @@ def start_pipe_reader(
     on_msg: Callable[[Any], None],
     on_eof: Callable[[], None],
     name: str,
+    prepare: Callable[[Any], Any] | None = None,
 ) -> threading.Thread:
     """Read ``conn`` in a thread (blocking) and hand each message to ``loop``.
 
@@ -294,6 +307,8 @@ def start_pipe_reader(
                 with contextlib.suppress(RuntimeError):  # the loop may be closed already
                     loop.call_soon_threadsafe(on_eof)
                 return
+            if prepare is not None:
+                msg = prepare(msg)
             try:
                 loop.call_soon_threadsafe(on_msg, msg)
             except RuntimeError:

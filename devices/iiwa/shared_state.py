@@ -11,6 +11,7 @@ the trajectory's source is alive. ``time.monotonic`` is system-wide, so both sid
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 
@@ -113,10 +114,14 @@ class SharedState:
         self._data[:] = values
         self._seq[0] += np.uint64(1)
 
-    def read_raw(self, retries: int = 100) -> Array | None:
-        for _ in range(retries):
+    def read_raw(self, retries: int = 2000) -> Array | None:
+        """A consistent copy of the state (None if never published, or the writer stayed
+        mid-write for all ``retries``, e.g. preempted: the reader yields its CPU meanwhile)."""
+        for k in range(retries):
             s1 = int(self._seq[0])
             if s1 & 1:
+                if k % 50 == 49:
+                    time.sleep(0)
                 continue
             out = self._data.copy()
             if int(self._seq[0]) == s1:

@@ -1,0 +1,79 @@
+"""The FRI client in its own process: trajectory hand-off, state seqlock, heartbeat."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from devices.iiwa.fri_process import FriClientProcess, FriProcessConfig
+from devices.iiwa.quality import QualityConfig
+from devices.iiwa.shared_state import SharedState
+from devices.iiwa.sim_server import SimulatorServer
+from devices.iiwa.simulator import ControllerSim, SimConfig
+from devices.iiwa.trajectory import JointTrajectory
+
+Q0 = np.array([0.0, 0.5, 0.0, -1.0, 0.0, 0.5, 0.0])
+pytestmark = pytest.mark.timeout(60)
+
+
+def test_seqlock_round_trip_and_torn_read_detection() -> None:
+    s = SharedState.create()
+    try:
+        assert s.read() is None  # nothing published yet
+        s.publish_values([float(i) for i in range(44)])
+        snap = s.read()
+        assert snap is not None and snap.q.tolist() == [float(i) for i in range(16, 23)]
+        s._seq[0] += np.uint64(1)  # a writer caught mid-write: readers give up, never tear
+        assert s.read_raw(retries=3) is None
+        s.beat(12.5)
+        assert s.heartbeat() == 12.5
+    finally:
+        s.close()
+
+
+async def test_large_trajectory_hand_off_and_stale_heartbeat() -> None:
+    proc = FriClientProcess(FriProcessConfig(host="127.0.0.1", port=0, stale_after=0.3))
+    await proc.start()
+    assert proc.address is not None
+    sim = ControllerSim(
+        SimConfig(send_period_ms=2, quality=QualityConfig(on_time_fraction=5.0)), q0=Q0
+    )
+    server = SimulatorServer(sim, proc.address)
+    server.start()
+    try:
+        server.call(lambda s: (s.open_session(0.0), s.start_overlay(0.0)))
+        deadline = time.monotonic() + 20
+        while (st := proc.state()) is None or st.session_state != 4:
+            proc.beat()
+            assert time.monotonic() < deadline and proc.alive
+            await asyncio.sleep(0.01)
+        # 5000 points, ~560 kB pickled: far more than a pipe buffer
+        t = np.linspace(0.0, 60.0, 5000)
+        amp = np.full(7, 0.1)
+        w = 2 * np.pi / 8
+        traj = JointTrajectory(
+            t, Q0 + np.outer(np.sin(w * t), amp), np.outer(w * np.cos(w * t), amp)
+        )
+        proc.beat()
+        gen = await proc.execute(traj)
+        assert gen == 1 and proc.alive
+        while (st := proc.state()) is not None and st.follower != "following":
+            proc.beat()
+            assert time.monotonic() < deadline, st
+            await asyncio.sleep(0.01)
+        # the daemon goes silent: the follower stops by itself
+        while (st := proc.state()) is not None and st.follower not in ("fault", "stopped"):
+            assert time.monotonic() < deadline
+            await asyncio.sleep(0.01)
+        assert st is not None and st.follower == "fault"
+        assert proc.alive and sim.stats.rejected["limit_violation"] == 0
+        with pytest.raises(ValueError):  # a second trajectory far from the robot is refused
+            proc.beat()
+            await proc.execute(JointTrajectory(np.array([0.0, 1.0]), np.vstack([Q0 + 9, Q0])))
+    finally:
+        server.stop()
+        await proc.stop()
+    assert not proc.alive
