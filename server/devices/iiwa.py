@@ -94,6 +94,13 @@ _CONTROL_NAMES = {int(c): c.name for c in ControlMode}
 _CCMODE_NAMES = {int(c): c.name for c in ClientCommandMode}
 
 
+def _restart_overlay(sim: Any) -> None:
+    """The simulated robot application with reconnect on (the Sunrise app's
+    ``ramsd_reconnect``): after a quality abort it starts the overlay motion again."""
+    if sim.session_open and not sim.overlay_requested and sim.safety_state == 0:
+        sim.start_overlay(0.0)
+
+
 class IiwaService(DeviceService):
     name = "iiwa"
 
@@ -242,6 +249,8 @@ class IiwaService(DeviceService):
             self._state, self._ok = "fault", False
             self._detail = "the FRI process ended; restart the daemon"
             return
+        if self.sim_server is not None and self.config.sim_auto_start:
+            self.sim_server.call(_restart_overlay)
         st = proc.state()
         if st is None:
             return
