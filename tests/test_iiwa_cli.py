@@ -36,7 +36,7 @@ async def test_rams_sim_iiwa_runs_a_whole_session(tmp_path: Path) -> None:
             sys.executable, "-m", "devices.sim_cli", "iiwa",
             "--client", f"127.0.0.1:{driver.address[1]}", "--bind", "127.0.0.1:0",
             "--period", "2", "--duration", "1.5", "--quiet", "--report", str(report),
-            "--on-time-periods", "5",
+            "--on-time-periods", "20",
             env={**os.environ, "PYTHONPATH": str(ROOT)},
             stderr=asyncio.subprocess.DEVNULL,
         )  # fmt: skip

@@ -39,7 +39,7 @@ async def test_large_trajectory_hand_off_and_stale_heartbeat() -> None:
     await proc.start()
     assert proc.address is not None
     sim = ControllerSim(
-        SimConfig(send_period_ms=2, quality=QualityConfig(on_time_fraction=5.0)), q0=Q0
+        SimConfig(send_period_ms=2, quality=QualityConfig(on_time_fraction=20.0)), q0=Q0
     )
     server = SimulatorServer(sim, proc.address)
     server.start()

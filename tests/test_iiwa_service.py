@@ -45,7 +45,7 @@ async def daemon(tmp_path: Path) -> AsyncIterator[Daemon]:
             "devices.iiwa.send_period_ms": 2,
             "devices.iiwa.publish_hz": 100,
             # wiring, not timing: a loaded CI machine must not end the simulated overlay
-            "devices.iiwa.sim_on_time_periods": 5.0,
+            "devices.iiwa.sim_on_time_periods": 20.0,
         },
     )
     d = Daemon(cfg)

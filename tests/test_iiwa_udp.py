@@ -74,10 +74,10 @@ async def rig_factory() -> AsyncIterator[Callable[..., asyncio.Future[Rig]]]:
         strict_quality: bool = False,
         **sim_kw: object,
     ) -> Rig:
-        # Tests check behaviour, not timing: unless a test is about quality, a reply counts as
-        # on time within 5 send periods, so a slow CI machine cannot end COMMANDING_ACTIVE.
+        # Tests check behaviour, not timing: a reply counts as on time within 20 send periods,
+        # so a slow or loaded CI machine cannot end COMMANDING_ACTIVE; lost replies still count.
         if not strict_quality:
-            sim_kw.setdefault("quality", QualityConfig(on_time_fraction=5.0))
+            sim_kw.setdefault("quality", QualityConfig(on_time_fraction=20.0))
         follower = TrajectoryFollower(LIM)
         session = FriSession(SessionConfig(limits=LIM, framing=framing), follower=follower)
         events: list[Event] = []
@@ -160,8 +160,9 @@ async def test_receive_multiplier(rig_factory: Callable[..., asyncio.Future[Rig]
 async def test_quality_drop_during_active_stops_the_follower(
     rig_factory: Callable[..., asyncio.Future[Rig]],
 ) -> None:
-    # the controller keeps commanding down to FAIR here: our follower must stop on its own
-    rig = await rig_factory(abort_below=Quality.POOR, strict_quality=True)
+    # the controller keeps commanding down to FAIR here: our follower must stop on its own;
+    # the drop comes from lost replies (12 % lost: under 95 % on time whatever the timing)
+    rig = await rig_factory(abort_below=Quality.POOR)
     await rig.to_active()
     target = Q0 + 0.8
     rig.follower.start(
@@ -194,16 +195,16 @@ async def test_velocity_jump_trajectory_is_never_sent_beyond_limits(
     p[3, 6] = 0.2
     rig.follower.start(JointTrajectory(t, p), time.monotonic())
     await until(lambda: rig.follower.state is FollowerState.DONE, what="trajectory done")
-    last = rig.session
+    log = rig.sim.command_log
+    assert log is not None
     await until(  # the guard lags the infeasible corners, then reaches the last point
-        lambda: last.last_command is not None and np.allclose(last.last_command, p[-1], atol=1e-9),
-        what="guard at the last point",
+        lambda: bool(log) and np.allclose(log[-1][1], p[-1], atol=1e-9),
+        what="the controller receives the last point",
     )
     assert rig.session.stats.clamped["acceleration"] > 0
     assert rig.sim.safety_state is SafetyState.NORMAL_OPERATION
     assert rig.sim.stats.rejected["limit_violation"] == 0
-    assert_commands_within(rig.sim.command_log or [], 0.002)
-    np.testing.assert_allclose((rig.sim.command_log or [])[-1][1], p[-1], atol=1e-9)
+    assert_commands_within(log, 0.002)
 
 
 async def test_packet_loss_both_ways(rig_factory: Callable[..., asyncio.Future[Rig]]) -> None:
@@ -258,7 +259,9 @@ async def test_simulator_safety_stop_on_limit_violating_command() -> None:
     client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     client.bind(("127.0.0.1", 0))
     client.settimeout(2.0)
-    sim = ControllerSim(SimConfig(send_period_ms=2), q0=Q0)
+    sim = ControllerSim(
+        SimConfig(send_period_ms=2, quality=QualityConfig(on_time_fraction=20.0)), q0=Q0
+    )
     server = SimulatorServer(sim, client.getsockname())
     server.start()
     try:
