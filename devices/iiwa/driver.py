@@ -102,8 +102,12 @@ class FriClientDriver:
                 s.drop("wrong_peer", f"datagram from {addr[0]}:{addr[1]}, not the controller")
                 self._dispatch()
                 return
-        if s.receive_datagram(data, now) is not None:
-            self.peer = addr
+        try:
+            if s.receive_datagram(data, now) is not None:
+                self.peer = addr
+        except Exception as e:  # a bug of ours must not end the session: count, log, go on
+            log.exception("FRI session failed on a datagram")
+            s.drop("internal_error", f"{type(e).__name__}: {e}")
         out = s.datagrams_to_send()
         if out and self._transport is not None:
             dest = self.peer if self.controller is None else (self.controller[0], addr[1])
