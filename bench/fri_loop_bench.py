@@ -15,9 +15,9 @@ Three processes plus load, all on this machine:
 
 Budgets (issue 4): at 5 ms, zero missed replies and p99.9 < 1 ms; at 1 ms, p99 < 0.5 ms.
 
-    python bench/fri_loop_bench.py            # 60 s per period
+    python bench/fri_loop_bench.py            # 60 s per period, SCHED_FIFO 80 as the daemon
     python bench/fri_loop_bench.py --quick    # short runs, under 30 s in all
-    python bench/fri_loop_bench.py --rt 80    # SCHED_FIFO for the FRI process and simulator
+    python bench/fri_loop_bench.py --rt 0     # normal priority (fails the budget on 2 cores)
     python bench/fri_loop_bench.py --nice-worker 10   # the CPU job at a lower priority
 """
 
@@ -77,8 +77,7 @@ async def _daemon_main(args: argparse.Namespace) -> None:
         "devices.iiwa.host": "127.0.0.1",
         "devices.iiwa.port": args.fri_port,
     }
-    if args.rt:
-        overrides["devices.iiwa.realtime_priority"] = args.rt
+    overrides["devices.iiwa.realtime_priority"] = args.rt or 0
     d = Daemon(load_config(None, overrides))
     await d.start()
     worker = mp.get_context("spawn").Process(
@@ -159,8 +158,7 @@ def run_one(
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     daemon_cmd = [py, __file__, "--role", "daemon", "--fri-port", str(fri_port)]
     daemon_cmd += ["--duration", str(duration + warmup), "--nice-worker", str(nice_worker)]
-    if rt:
-        daemon_cmd += ["--rt", str(rt)]
+    daemon_cmd += ["--rt", str(rt or 0)]
     daemon = subprocess.Popen(
         daemon_cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
     )
@@ -201,7 +199,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short runs, under 30 s in all")
     ap.add_argument("--duration", type=float, default=None, help="s per period (default 60)")
-    ap.add_argument("--rt", type=int, default=None, help="SCHED_FIFO priority for FRI + sim")
+    ap.add_argument(
+        "--rt",
+        type=int,
+        default=80,
+        help="SCHED_FIFO priority for the FRI process and simulator, as the daemon's default "
+        "(devices.iiwa.realtime_priority = 80); 0 = normal priority",
+    )
     ap.add_argument("--nice-worker", type=int, default=0, help="nice value of the CPU job")
     ap.add_argument("--role", default="bench", help=argparse.SUPPRESS)
     ap.add_argument("--fri-port", type=int, default=0, help=argparse.SUPPRESS)
@@ -240,7 +244,7 @@ def main() -> int:
         "bench": "fri_loop_bench",
         "ok": bool(ok5 and ok1),
         "duration_s": duration,
-        "rt_priority": args.rt,
+        "rt_priority": args.rt or None,
         "nice_worker": args.nice_worker,
         "p50_5ms": r5.get("p50_ms"),
         "p99_5ms": r5.get("p99_ms"),

@@ -22,6 +22,7 @@ import logging
 import multiprocessing as mp
 import os
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -133,6 +134,8 @@ def _apply_os_tuning(cfg: FriProcessConfig) -> list[str]:
 
 
 def _child_main(cfg: FriProcessConfig, conn: Connection, shm_name: str) -> None:
+    # Ctrl-C in a terminal reaches the whole process group: the parent decides when we stop.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     out: queue.SimpleQueue[Any] = queue.SimpleQueue()
     root = logging.getLogger()
     root.handlers[:] = [_PipeLogHandler(out)]

@@ -66,7 +66,14 @@ class Config(BaseModel):
     start_tolerance: float = Field(default=0.02, gt=0.0, le=0.5, description="rad")
     stale_after: float = Field(default=0.5, gt=0.0, le=10.0, description="s of daemon silence")
     publish_hz: float = Field(default=50.0, gt=0.0, le=500.0)
-    realtime_priority: int | None = Field(default=None, ge=1, le=99)
+    realtime_priority: int = Field(
+        default=80,
+        ge=0,
+        le=99,
+        description="SCHED_FIFO priority of the FRI process (as lbr_fri_ros2_stack's rt_prio); "
+        "needs root or an rtprio limit, else it runs as a normal process and says so; "
+        "0 = normal priority",
+    )
     cpu: int | None = Field(default=None, ge=0)
     # simulated controller only (a real controller's robot application sets these)
     send_period_ms: int = Field(default=5, ge=1, le=10)
@@ -110,6 +117,7 @@ class IiwaService(DeviceService):
         self.sim_server: Any = None  # devices.iiwa.sim_server.SimulatorServer in simulated mode
         self._ctx: DeviceContext | None = None
         self._task: asyncio.Task[None] | None = None
+        self._stopping = False
         self._fk: Any = None
         self._detail = "starting"
         self._state = "starting"
@@ -146,7 +154,7 @@ class IiwaService(DeviceService):
             stale_after=c.stale_after,
             monitor_reply=c.monitor_reply,
             framing=c.framing == "2.7",
-            realtime_priority=c.realtime_priority,
+            realtime_priority=c.realtime_priority or None,
             cpu=c.cpu,
         )
         self.proc = FriClientProcess(pcfg, on_event=self._on_event)
@@ -198,6 +206,7 @@ class IiwaService(DeviceService):
             self.sim_server.call(lambda s: (s.open_session(0.0), s.start_overlay(0.0)))
 
     async def stop(self) -> None:
+        self._stopping = True
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -304,16 +313,13 @@ class IiwaService(DeviceService):
     def _on_event(self, ev: dict[str, Any]) -> None:
         kind = ev.get("kind")
         log = self._log
+        # state, quality and stall transitions are logged once, by the driver in the FRI process
         if kind == "state":
-            lvl = logging.WARNING if ev["new"] == "IDLE" else logging.INFO
-            log.log(lvl, "FRI state %s -> %s: %s", ev["old"], ev["new"], ev["explanation"])
             self._detail = ev["explanation"]
         elif kind == "quality":
-            log.info("FRI quality %s -> %s: %s", ev["old"], ev["new"], ev["explanation"])
             if ev["new"] in ("POOR", "FAIR"):
                 self._detail = ev["explanation"]
         elif kind == "stalled":
-            log.warning("FRI stalled %.1f s: %s", ev["seconds"], ev["explanation"])
             self._detail = ev["explanation"]
         elif kind == "follower":
             if ev.get("fault"):
@@ -321,7 +327,10 @@ class IiwaService(DeviceService):
             else:
                 log.info("iiwa follower %s", ev["state"])
         elif kind == "process_exit":
-            log.error("the FRI process ended")
+            if self._stopping:
+                log.info("the FRI process ended")
+            else:
+                log.error("the FRI process ended unexpectedly")
             self._detail = ev["explanation"]
         if self._ctx is not None and self._ctx.on_event is not None and kind != "dropped":
             self._ctx.on_event(f"iiwa.{kind}", ev)
