@@ -62,3 +62,17 @@ def test_ramsd_exits_2_on_a_bad_config(tmp_path: Path, capsys: pytest.CaptureFix
     assert ramsd_main(["--config", str(p)]) == 2
     assert "server.port" in capsys.readouterr().err
     assert ramsd_main(["--check-config"]) == 0
+
+
+def test_the_readme_example_config_is_valid(tmp_path: Path) -> None:
+    import re
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    (block,) = re.findall(r"```toml\n(.*?)\n```", readme, re.S)
+    p = tmp_path / "lab.toml"
+    p.write_text(block)
+    cfg = load_config(p)
+    assert cfg.server.host == "0.0.0.0" and cfg.server.token
+    assert cfg.devices.ndi.mode == "serial" and cfg.devices.ndi.tools[0].role == "patient"
+    assert cfg.devices.iiwa.mode == "real" and cfg.devices.clicker.devices[0].id == 1
+    assert not cfg.simulated
