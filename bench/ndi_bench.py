@@ -19,6 +19,7 @@ import multiprocessing as mp
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -65,6 +66,21 @@ def _parse_time(wire: bytes, cmd: str, n: int) -> float:
     return statistics.median(times)
 
 
+def _graph_writer(arrivals: list[tuple[float, int | None]]) -> Callable[[TrackingFrame], None]:
+    """What the daemon adapter does per frame: every tool into (or out of) a frame graph."""
+    graph = FrameGraph(clock=time.perf_counter)
+
+    def on_frame(f: TrackingFrame) -> None:
+        for p in f.tools:
+            if p.T is not None:
+                graph.set("N", f"O_{p.name}", p.T, stamp=f.stamp, source="ndi")
+            else:
+                graph.remove("N", f"O_{p.name}")
+        arrivals.append((time.perf_counter(), f.frame_number))
+
+    return on_frame
+
+
 async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
     world = ScriptedWorld()
     core = TrackerCore(world, SimConfig(seed=1))
@@ -77,15 +93,7 @@ async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
 
     server = SimServer(core, break_silence=0.1, clock=time.perf_counter, on_write=on_write)
     server.start()
-    graph = FrameGraph(clock=time.perf_counter)
-
-    def on_frame(f: TrackingFrame) -> None:
-        for p in f.tools:
-            if p.T is not None:
-                graph.set("N", f"O_{p.name}", p.T, stamp=f.stamp, source="ndi")
-            else:
-                graph.remove("N", f"O_{p.name}")
-        arrivals.append((time.perf_counter(), f.frame_number))
+    on_frame = _graph_writer(arrivals)
 
     async def opener() -> ByteStream:
         return SerialStream(server.slave_path)
@@ -130,15 +138,7 @@ async def _latency_other_process(seconds: float) -> tuple[list[float], dict[str,
     try:
         path = ours.recv() if ours.poll(30) else ""
         arrivals: list[tuple[float, int | None]] = []
-        graph = FrameGraph(clock=time.perf_counter)
-
-        def on_frame(f: TrackingFrame) -> None:
-            for p in f.tools:
-                if p.T is not None:
-                    graph.set("N", f"O_{p.name}", p.T, stamp=f.stamp, source="ndi")
-                else:
-                    graph.remove("N", f"O_{p.name}")
-            arrivals.append((time.perf_counter(), f.frame_number))
+        on_frame = _graph_writer(arrivals)
 
         async def opener() -> ByteStream:
             return SerialStream(path)
