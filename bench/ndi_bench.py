@@ -81,25 +81,17 @@ def _graph_writer(arrivals: list[tuple[float, int | None]]) -> Callable[[Trackin
     return on_frame
 
 
-async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
-    world = ScriptedWorld()
-    core = TrackerCore(world, SimConfig(seed=1))
-    writes: list[tuple[float, bytes]] = []
+async def _drive(
+    path: str, seconds: float
+) -> tuple[list[tuple[float, int | None]], dict[str, int]]:
+    """Our driver on the pty at ``path``: frames that reached the graph during ``seconds``."""
     arrivals: list[tuple[float, int | None]] = []
 
-    def on_write(data: bytes, t: float) -> None:
-        if data[:2] == b"\xc4\xa5":
-            writes.append((t, data))  # decoded after the run, not on the measured path
-
-    server = SimServer(core, break_silence=0.1, clock=time.perf_counter, on_write=on_write)
-    server.start()
-    on_frame = _graph_writer(arrivals)
-
     async def opener() -> ByteStream:
-        return SerialStream(server.slave_path)
+        return SerialStream(path)
 
     tools = [ToolConfig(s, romlib.synthetic_rom_path(s).read_bytes()) for s in STEMS]
-    driver = NdiDriver(opener, tools, on_frame, DriverOptions(rate_hz=60.0))
+    driver = NdiDriver(opener, tools, _graph_writer(arrivals), DriverOptions(rate_hz=60.0))
     await driver.start()
     t_end = time.perf_counter() + 15.0
     while not arrivals and time.perf_counter() < t_end:
@@ -108,9 +100,23 @@ async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
     await asyncio.sleep(seconds)
     measured = arrivals[first:]
     await driver.stop()
+    return measured, dict(driver.counters)
+
+
+async def _latency(seconds: float) -> tuple[list[float], dict[str, int]]:
+    world = ScriptedWorld()
+    core = TrackerCore(world, SimConfig(seed=1))
+    writes: list[tuple[float, bytes]] = []
+
+    def on_write(data: bytes, t: float) -> None:
+        if data[:2] == b"\xc4\xa5":
+            writes.append((t, data))  # decoded after the run, not on the measured path
+
+    server = SimServer(core, break_silence=0.1, clock=time.perf_counter, on_write=on_write)
+    server.start()
+    measured, counters = await _drive(server.slave_path, seconds)
     server.stop()
     lat = _pair(writes, measured)
-    counters = dict(driver.counters)
     counters["frames_measured"] = len(lat)
     return lat, counters
 
@@ -137,29 +143,14 @@ async def _latency_other_process(seconds: float) -> tuple[list[float], dict[str,
     proc.start()
     try:
         path = ours.recv() if ours.poll(30) else ""
-        arrivals: list[tuple[float, int | None]] = []
-        on_frame = _graph_writer(arrivals)
-
-        async def opener() -> ByteStream:
-            return SerialStream(path)
-
-        tools = [ToolConfig(s, romlib.synthetic_rom_path(s).read_bytes()) for s in STEMS]
-        driver = NdiDriver(opener, tools, on_frame, DriverOptions(rate_hz=60.0))
-        await driver.start()
-        t_end = time.perf_counter() + 15.0
-        while not arrivals and time.perf_counter() < t_end:
-            await asyncio.sleep(0.01)
-        first = len(arrivals)
-        await asyncio.sleep(seconds)
-        measured = arrivals[first:]
-        await driver.stop()
+        measured, counters = await _drive(path, seconds)
         ours.send("stop")
         writes = ours.recv() if ours.poll(30) else []
     finally:
         proc.join(timeout=10)
         if proc.is_alive():
             proc.kill()
-    return _pair(writes, measured), dict(driver.counters)
+    return _pair(writes, measured), counters
 
 
 def _pair(
