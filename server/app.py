@@ -33,7 +33,7 @@ from server.config import DaemonConfig
 from server.devices import DEVICE_NAMES, adapter
 from server.devices.base import DeviceContext, DeviceService, DeviceStatus
 from server.frames import FrameError, FrameGraph
-from server.hub import Hub, Subscription
+from server.hub import Hub
 from server.log import RateLimitedLog, kv
 from server.session import ClientSession, matrix_of, pose_of
 from server.simworld import SimWorld
@@ -203,12 +203,6 @@ class Daemon:
         self.sessions.pop(s.session_id, None)
         if self.lease_holder is s:
             self.release_lease(s)
-
-    def subscribe(self, s: ClientSession, sub: Subscription) -> None:
-        self.hub.add(sub)
-
-    def unsubscribe(self, s: ClientSession, sub: Subscription) -> None:
-        self.hub.remove(sub)
 
     # -- lease ---------------------------------------------------------------------------------
     def grant_lease(self, s: ClientSession, forced: bool) -> None:

@@ -316,7 +316,7 @@ class ClientSession:
         self._closing = True
         self.outbox.close()
         for sub in self.subs.values():
-            self.daemon.unsubscribe(self, sub)
+            self.daemon.hub.remove(sub)
         self.subs.clear()
         for t in self._tasks:
             t.cancel()
@@ -358,7 +358,7 @@ class ClientSession:
             case Unsubscribe(id=rid, topic=topic):
                 sub = self.subs.pop(topic, None)
                 if sub is not None:
-                    self.daemon.unsubscribe(self, sub)
+                    self.daemon.hub.remove(sub)
                 self.send(Unsubscribed(reply_to=rid, topic=topic))
             case TakeLease(id=rid, force=force):
                 holder = self.daemon.lease_holder
@@ -410,7 +410,7 @@ class ClientSession:
             )
         old = self.subs.pop(msg.topic, None)
         if old is not None:
-            self.daemon.unsubscribe(self, old)
+            self.daemon.hub.remove(old)
         sub = Subscription(
             topic=msg.topic,
             outbox=self.outbox,
@@ -426,7 +426,7 @@ class ClientSession:
             self._tasks.append(task)
             sub.key = f"frames:{id(task)}"
         else:
-            self.daemon.subscribe(self, sub)
+            self.daemon.hub.add(sub)
 
     async def _stream_frames(
         self, sub: Subscription, pairs: list[tuple[str, str]], rate: float
