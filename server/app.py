@@ -239,6 +239,7 @@ class Daemon:
                 start_pool=self.start_pool,
                 world=self.world,
                 data_dir=self.config.data_dir,
+                services=self.services,
             )
             fault = await self._start_part("service", name, service.start(ctx), service.stop)
             if fault is None:

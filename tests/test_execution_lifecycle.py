@@ -350,6 +350,18 @@ def test_a_too_fast_trajectory_is_refused_at_confirm_with_the_joint_and_figure()
     assert "A1" in r.message and life.status(plan.plan_id).state is PlanState.REFUSED
 
 
+def test_a_failed_scene_check_of_the_plan_owner_refuses_the_plan_with_its_reason() -> None:
+    life = PlanLifecycle(CFG)
+    plan = move()
+    life.preview(plan, SESSION, CLIENT, T0)
+    fault = Reason("collision", "link 4 is 3 mm from the operator's right forearm")
+    r = confirm(life, plan.plan_id, T0 + 1, scene_fault=fault)
+    assert isinstance(r, Refusal) and r.code is RefusalCode.SCENE
+    assert r.message == fault.message and r.figures["cause"] == "collision"
+    assert life.status(plan.plan_id).state is PlanState.REFUSED
+    assert life.active is None
+
+
 @pytest.mark.parametrize(
     ("what", "change"),
     [

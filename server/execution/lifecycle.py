@@ -197,11 +197,17 @@ class RefusalCode(StrEnum):
     INPUTS_UNHEALTHY = "inputs_unhealthy"
     START_MISMATCH = "start_mismatch"
     LIMITS = "limits"
+    SCENE = "scene"  # the owner's re-validation (e.g. collision against the scene now) failed
 
 
 #: refusals after which the plan is ``refused`` (it failed re-validation); the others leave it
 REVALIDATION: frozenset[RefusalCode] = frozenset(
-    {RefusalCode.INPUTS_UNHEALTHY, RefusalCode.START_MISMATCH, RefusalCode.LIMITS}
+    {
+        RefusalCode.INPUTS_UNHEALTHY,
+        RefusalCode.START_MISMATCH,
+        RefusalCode.LIMITS,
+        RefusalCode.SCENE,
+    }
 )
 
 
@@ -388,8 +394,13 @@ class PlanLifecycle:
         lease_generation: int,
         inputs: SupervisorInputs,
         now: float,
+        scene_fault: Reason | None = None,
     ) -> Confirmed | Refusal:
-        """Accept or refuse a confirm (see the module docstring for the rules)."""
+        """Accept or refuse a confirm (see the module docstring for the rules).
+
+        ``scene_fault``: the result of the plan owner's own re-validation against the world now
+        (the planner's collision check with the operator's current shapes); None if it passed or
+        the plan has none. It refuses the plan like the other re-validation checks."""
         rec = self._plans.get(plan_id)
 
         def refuse(code: RefusalCode, message: str, **figures: float | int | str) -> Refusal:
@@ -480,6 +491,8 @@ class PlanLifecycle:
                 limit=v.limit,
                 peak=v.peak,
             )
+        if scene_fault is not None:
+            return refuse(RefusalCode.SCENE, scene_fault.message, cause=scene_fault.code)
         rec.session, rec.client = session, client
         rec.confirmed_at, rec.lease_generation = now, lease_generation
         audit = self._apply(

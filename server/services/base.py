@@ -63,6 +63,11 @@ class ServiceContext:
     world: SimWorld | None  # the simulated world, or None with real devices
     data_dir: str
     start_pool: Callable[[], Awaitable[WorkerPool]] | None = None
+    services: Mapping[str, Service] | None = None  # the services started before this one
+
+    def service(self, name: str) -> Service | None:
+        """A service started before this one (``SERVICES`` order), or None if it is off."""
+        return None if self.services is None else self.services.get(name)
 
     def register(self, model: type[BaseModel], handler: Handler, rule: Rule) -> None:
         """Serve request ``model`` with ``handler``, for clients that meet ``rule``."""

@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+from collections.abc import Awaitable, Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -68,6 +69,10 @@ from server.services.base import Service, ServiceConfig, ServiceContext, Service
 
 if TYPE_CHECKING:
     from server.devices.iiwa import IiwaService
+
+
+Revalidate = Callable[[Plan], Awaitable[Reason | None]]
+"""A plan owner's check at confirm time: None if the plan is still safe, else why not."""
 
 
 class ExecutionServiceConfig(ServiceConfig):
@@ -126,6 +131,7 @@ class ExecutionService(Service):
         self._exec_request: int | None = None  # its request id in the FRI process
         self._last_progress = -math.inf
         self._unsubscribe: list[Any] = []
+        self._revalidate: dict[str, Revalidate] = {}
         self.stops = 0
         self.audit_errors = 0
 
@@ -301,9 +307,6 @@ class ExecutionService(Service):
         return self._iiwa
 
     def _on_move_to_joints(self, req: Request[MoveToJoints]) -> PlanPreview:
-        iiwa = self._require_robot()
-        ctx = self._ctx
-        assert ctx is not None
         msg = req.msg
         if (msg.joints is None) == (msg.named is None):
             raise ProtocolError(
@@ -313,12 +316,26 @@ class ExecutionService(Service):
             goal = self.core.pose(msg.named) if msg.named else np.asarray(msg.joints, dtype=float)
         except UnknownPose as e:
             raise ProtocolError(ErrorCode.invalid_message, str(e.args[0])) from None
+        plan, speed = self.plan_joint_move(goal, msg.speed_factor, label=msg.named or "joints")
+        self.submit(plan, req.session.session_id, req.session.client)
+        return self._preview(plan, speed, req.id)
+
+    # -- the API of other services (planning, calibration) -------------------------------------
+    def measured_joints(self) -> np.ndarray:
+        """The robot's measured joints, fresh within the FRI budget, or ``refused``."""
+        iiwa = self._require_robot()
+        assert self._ctx is not None
         st = iiwa.latest()
-        now = ctx.clock()
-        if st is None or now - st.stamp > self.core.fri_budget:
+        if st is None or self._ctx.clock() - st.stamp > self.core.fri_budget:
             raise ProtocolError(ErrorCode.refused, "no fresh robot state: cannot plan from it")
-        q0 = np.asarray(st.snapshot.q, dtype=np.float64)
-        speed = msg.speed_factor or self.core.speed_factor
+        return np.asarray(st.snapshot.q, dtype=np.float64)
+
+    def plan_joint_move(
+        self, goal: np.ndarray, speed_factor: float | None = None, *, label: str = "joints"
+    ) -> tuple[Plan, float]:
+        """A jerk-limited joint move from the measured joints to ``goal`` (not yet previewed)."""
+        q0 = self.measured_joints()
+        speed = speed_factor or self.core.speed_factor
         try:
             traj = plan_joint_move(
                 q0,
@@ -330,11 +347,28 @@ class ExecutionService(Service):
             )
         except InvalidMove as e:
             raise ProtocolError(ErrorCode.refused, str(e)) from None
-        plan = make_plan("joint_move", traj, q0, label=msg.named or "joints")
-        self.lifecycle.preview(plan, req.session.session_id, req.session.client, now)
+        return make_plan("joint_move", traj, q0, label=label), speed
+
+    def submit(
+        self, plan: Plan, session_id: str, client: str, revalidate: Revalidate | None = None
+    ) -> None:
+        """Make ``plan`` the latest preview for ``session_id``; nothing moves until its confirm.
+
+        ``revalidate`` (the plan owner's check against the world at confirm time, e.g. collision
+        with the operator's shapes now) is awaited before the lifecycle's own checks; a Reason it
+        returns refuses the confirm."""
+        assert self._ctx is not None
+        now = self._ctx.clock()
+        self.lifecycle.preview(plan, session_id, client, now)
+        self._revalidate = {plan.plan_id: revalidate} if revalidate is not None else {}
         self._flush_audit()
         self._publish_progress(plan.plan_id, now)
-        return self._preview(plan, speed, req.id)
+
+    def plan_state(self, plan_id: str) -> PlanState | None:
+        try:
+            return self.lifecycle.status(plan_id).state
+        except UnknownPlan:
+            return None
 
     def _preview(self, plan: Plan, speed: float, reply_to: int | None) -> PlanPreview:
         from devices.iiwa.model import forward_kinematics
@@ -362,6 +396,14 @@ class ExecutionService(Service):
         ctx = self._ctx
         assert ctx is not None
         msg = req.msg
+        check = self._revalidate.get(msg.plan_id)
+        scene_fault = None
+        if check is not None and self.lifecycle.latest == msg.plan_id:
+            try:
+                scene_fault = await check(self.lifecycle.plan(msg.plan_id))
+            except Exception as e:  # a check that cannot run refuses: fail closed
+                ctx.log.exception("execution: re-validation of %s failed", msg.plan_id)
+                scene_fault = Reason("revalidation_failed", f"{type(e).__name__}: {e}")
         now = ctx.clock()
         result = self.lifecycle.confirm(
             msg.plan_id,
@@ -370,6 +412,7 @@ class ExecutionService(Service):
             lease_generation=msg.lease_generation,
             inputs=self.inputs(now),
             now=now,
+            scene_fault=scene_fault,
         )
         self._flush_audit()
         if not isinstance(result, Confirmed):
