@@ -1,7 +1,8 @@
 """Protocol benchmark: codec cost and pose fan-out latency.
 
 1. encode + decode of a 10-tool ``tracking`` frame, JSON vs msgpack (the peer of each other);
-2. a 60 Hz ``hmd`` pose topic (head + 2 x 26 joints) fanned out by the daemon to 8 clients on
+2. a 60 Hz ``hmd`` pose topic (head + 2 x 26 joints, packed as a headset sends them in 1.6;
+   ``--hands joints`` for the 1.0 form) fanned out by the daemon to 8 clients on
    loopback (half JSON, half msgpack): publish-to-receipt latency p50/p99, from the publisher's
    write to the frame's arrival at each subscriber's socket (the clients' own decoding is left
    out: it is the client's cost, not the daemon's). Daemon, publisher and subscribers run in three
@@ -37,6 +38,7 @@ from protocol import codec  # noqa: E402
 from protocol.common import Pose  # noqa: E402
 from protocol.messages import Encoding  # noqa: E402
 from protocol.topics import TrackedTool, TrackingMessage  # noqa: E402
+from protocol.version import VERSION  # noqa: E402
 
 BUDGET_P99_MS = 1.0
 
@@ -104,7 +106,7 @@ def start_daemon() -> tuple[subprocess.Popen[str], int]:
             return proc, int(m.group(1))
 
 
-def publisher(port: int, seconds: float, ready: Any, sent: Any) -> None:
+def publisher(port: int, seconds: float, ready: Any, sent: Any, packed: bool) -> None:
     """Stream a 60 Hz operator; ``sent[i]`` = CLOCK_MONOTONIC just before sample i hit the socket.
 
     Each sample's ``stamp`` is its index, so receivers can pair it with its send time.
@@ -114,7 +116,7 @@ def publisher(port: int, seconds: float, ready: Any, sent: Any) -> None:
         async with StubClient(port=port, name="bench-hmd", role="operator") as c:
             assert c._writer is not None
             frames = []
-            for i, msg in enumerate(scenario("reach-in", 60.0, seconds)):
+            for i, msg in enumerate(scenario("reach-in", 60.0, seconds, packed=packed)):
                 msg["stamp"] = float(i)
                 payload = json.dumps(msg).encode()
                 frames.append(len(payload).to_bytes(4, "big") + payload)
@@ -153,7 +155,9 @@ async def subscribers(port: int, n: int, seconds: float, ready: Any) -> list[tup
     taps = []
     for i in range(n):
         _, w = await asyncio.open_connection("127.0.0.1", port)
-        hello = {"type": "hello", "version": "1.3", "encodings": [("json", "msgpack")[i % 2]],
+        # taps speak the current protocol (hands in their sender's form), and answer no clock
+        # probes (the daemon does not need them to stream)
+        hello = {"type": "hello", "version": VERSION, "encodings": [("json", "msgpack")[i % 2]],
                  "client": f"tap{i}", "role": "viewer"}  # fmt: skip
         p = json.dumps(hello).encode()
         w.write(len(p).to_bytes(4, "big") + p)
@@ -200,6 +204,12 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="short run (under 30 s)")
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--seconds", type=float, default=None)
+    ap.add_argument(
+        "--hands",
+        choices=("packed", "joints"),
+        default="packed",
+        help="the headset's hand form: packed (1.6, what a headset sends) or joints (1.0)",
+    )
     args = ap.parse_args()
     seconds = args.seconds or (5.0 if args.quick else 20.0)
 
@@ -214,7 +224,8 @@ def main() -> int:
     try:
         ready = mp.Event()
         sent = mp.Array("d", int(seconds * 60), lock=False)
-        pub = mp.Process(target=publisher, args=(port, seconds, ready, sent))
+        packed = args.hands == "packed"
+        pub = mp.Process(target=publisher, args=(port, seconds, ready, sent, packed))
         pub.start()
         import uvloop
 
@@ -226,7 +237,10 @@ def main() -> int:
         proc.wait(timeout=10)
     expected = int(seconds * 60) * args.clients
     p50, p99 = pct(lat, 50) * 1e3, pct(lat, 99) * 1e3
-    print(f"\n60 Hz hmd topic -> {args.clients} clients on loopback, {seconds:g} s")
+    print(
+        f"\n60 Hz hmd topic ({args.hands} hands) -> {args.clients} clients on loopback, "
+        f"{seconds:g} s"
+    )
     print(f"  samples received {len(lat)} of ~{expected}")
     print(f"  publish->receipt p50 {p50:.3f} ms   p99 {p99:.3f} ms   max {max(lat) * 1e3:.3f} ms")
     print(f"  budget p99 < {BUDGET_P99_MS} ms")
@@ -242,6 +256,7 @@ def main() -> int:
             codec_figs["msgpack"]["total_us"] / codec_figs["json"]["total_us"], 3
         ),
         "fanout_clients": args.clients,
+        "hands": args.hands,
         "fanout_p50_ms": round(p50, 3),
         "fanout_p99_ms": round(p99, 3),
         "fanout_mean_ms": round(statistics.fmean(lat) * 1e3, 3),

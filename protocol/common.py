@@ -11,11 +11,14 @@ left-handed, Y-up data is converted by the client before it is sent.
 
 from __future__ import annotations
 
+import binascii
 import math
+import struct
+from collections.abc import Mapping
 from enum import StrEnum
-from typing import Annotated, Any, Literal, get_args
+from typing import Annotated, Any, Literal, cast, get_args
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, Strict
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, Strict, model_validator
 
 QUAT_NORMALISE_TOL = 1e-3
 """Inputs whose quaternion norm is within this of 1 are normalised; others are rejected."""
@@ -124,7 +127,137 @@ class HandJoint(WireModel):
     radius: Float = Field(default=0.01, ge=0.0, le=0.2, description="joint to skin, metres")
 
 
-class Hand(WireModel):
-    """One tracked hand: joints keyed by OpenXR joint name (all 26, or those tracked)."""
+# -- the packed hand (1.6) -------------------------------------------------------------------
+PACKED_FIELDS = ("px", "py", "pz", "qx", "qy", "qz", "qw", "radius")
+"""One packed joint: position (m), unit quaternion [x, y, z, w], radius (m), float32 each."""
+_PACKED_ROW = struct.Struct("<8f")
+PACKED_BYTES = len(HAND_JOINTS) * _PACKED_ROW.size  # 26 joints x 8 float32 = 832 bytes
+PACKED_CHARS = 4 * ((PACKED_BYTES + 2) // 3)  # 1112 base64 characters
+_PACKED_ALL = struct.Struct(f"<{len(HAND_JOINTS) * len(PACKED_FIELDS)}f")
+_UNIT_EXACT = 1e-6  # float32 quaternions this close to unit are forwarded as they came
+_RADIUS_MAX = struct.unpack("<f", struct.pack("<f", 0.2))[0]  # 0.2 m as float32 rounds it
+_EXACT_LO, _EXACT_HI = (1.0 - _UNIT_EXACT) ** 2, (1.0 + _UNIT_EXACT) ** 2
 
-    joints: dict[HandJointName, HandJoint] = Field(max_length=len(HAND_JOINTS))
+JointRow = tuple[Vec3, tuple[float, float, float, float], float]
+"""One joint as plain numbers: (position, quaternion [x, y, z, w], radius)."""
+
+
+def pack_hand(joints: Mapping[str, JointRow]) -> str:
+    """The ``packed`` form of a hand: base64 of 26 rows of 8 little-endian float32.
+
+    Rows are in OpenXR order (``HAND_JOINTS``); a joint that is not tracked is a row of NaN.
+    """
+    unknown = set(joints) - set(HAND_JOINTS)
+    if unknown:
+        raise ValueError(f"not OpenXR hand joints: {sorted(unknown)}")
+    nan = math.nan
+    flat: list[float] = []
+    for name in HAND_JOINTS:
+        row = joints.get(name)
+        if row is None:
+            flat.extend((nan,) * len(PACKED_FIELDS))
+        else:
+            (px, py, pz), (qx, qy, qz, qw), r = row
+            flat.extend((px, py, pz, qx, qy, qz, qw, r))
+    return binascii.b2a_base64(_PACKED_ALL.pack(*flat), newline=False).decode("ascii")
+
+
+def unpack_hand(packed: str) -> dict[str, JointRow]:
+    """The tracked joints of a packed hand (already validated), by OpenXR name."""
+    v = _PACKED_ALL.unpack(binascii.a2b_base64(packed))
+    out: dict[str, JointRow] = {}
+    for i, name in enumerate(HAND_JOINTS):
+        px, py, pz, qx, qy, qz, qw, r = v[8 * i : 8 * i + 8]
+        if px == px:  # not NaN: tracked
+            out[name] = ((px, py, pz), (qx, qy, qz, qw), r)
+    return out
+
+
+def _check_packed(packed: str) -> str:
+    """Validate a packed hand; return it, re-packed if a quaternion had to be normalised.
+
+    Each row is all NaN (not tracked) or all finite, with a radius in [0, 0.2] m and a quaternion
+    whose norm is within ``QUAT_NORMALISE_TOL`` of 1. Written for the 60 Hz hot path: whole-array
+    checks first (the sum of float32 values is finite in float64 iff all of them are)."""
+    try:
+        raw = binascii.a2b_base64(packed, strict_mode=True)
+    except binascii.Error as e:
+        raise ValueError(f"packed hand is not base64: {e}") from None
+    if len(raw) != PACKED_BYTES:
+        raise ValueError(
+            f"packed hand must be {PACKED_BYTES} bytes (26 joints x 8 float32), got {len(raw)}"
+        )
+    v = _PACKED_ALL.unpack(raw)
+    total = sum(v)
+    if total - total != 0.0:  # some NaN or infinity: only whole untracked rows may be NaN
+        rows = [v[k : k + 8] for k in range(0, len(v), 8)]
+        for name, row in zip(HAND_JOINTS, rows, strict=True):
+            if not all(math.isfinite(x) for x in row) and not all(x != x for x in row):
+                raise ValueError(f"joint {name}: a row is either all NaN (untracked) or all finite")
+        v = tuple(x for row in rows if row[0] == row[0] for x in row)  # the tracked rows
+    radii = v[7::8]
+    if radii and not (min(radii) >= 0.0 and max(radii) <= _RADIUS_MAX):
+        bad = next(r for r in radii if not 0.0 <= r <= _RADIUS_MAX)
+        raise ValueError(f"joint radius {bad:.4g} m is outside [0, 0.2]")
+    quats = zip(v[3::8], v[4::8], v[5::8], v[6::8], strict=True)
+    sq = [x * x + y * y + z * z + w * w for x, y, z, w in quats]
+    if not sq or (min(sq) >= _EXACT_LO and max(sq) <= _EXACT_HI):
+        return packed
+    lo, hi = (1.0 - QUAT_NORMALISE_TOL) ** 2, (1.0 + QUAT_NORMALISE_TOL) ** 2
+    if not (min(sq) >= lo and max(sq) <= hi):
+        n = math.sqrt(next(q for q in sq if not lo <= q <= hi))
+        raise ValueError(f"a joint's quaternion norm {n:.6g} is not 1 within {QUAT_NORMALISE_TOL}")
+    rows_out: dict[str, JointRow] = {}
+    for name, (p, (qx, qy, qz, qw), r) in unpack_hand(packed).items():
+        n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        rows_out[name] = (p, (qx / n, qy / n, qz / n, qw / n), r)
+    return pack_hand(rows_out)
+
+
+PackedHand = Annotated[
+    str,
+    Strict(),
+    Field(
+        min_length=PACKED_CHARS,
+        max_length=PACKED_CHARS,
+        description="base64 of 26 joints in OpenXR order x 8 little-endian float32 (px, py, pz, "
+        "qx, qy, qz, qw, radius; metres); an untracked joint is a row of NaN",
+    ),
+    AfterValidator(_check_packed),
+]
+
+
+class Hand(WireModel):
+    """One tracked hand, in one of two forms (exactly one is given).
+
+    ``joints``: keyed by OpenXR joint name (all 26, or those tracked), about 4 KB of JSON.
+    ``packed`` (1.6): the same numbers as 832 bytes of float32 in base64; a whole ``hmd_pose``
+    is decoded about three times faster. What a 60 Hz headset should send. Subscribers that
+    speak 1.6 receive a hand in the form its sender used; older ones always receive ``joints``.
+    """
+
+    joints: dict[HandJointName, HandJoint] | None = Field(default=None, max_length=len(HAND_JOINTS))
+    packed: PackedHand | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> Hand:
+        if (self.joints is None) == (self.packed is None):
+            raise ValueError("a hand has exactly one of 'joints' and 'packed'")
+        return self
+
+    def rows(self) -> dict[str, JointRow]:
+        """The tracked joints as plain numbers, whichever form the hand came in."""
+        if self.packed is not None:
+            return unpack_hand(self.packed)
+        assert self.joints is not None
+        return {n: (j.position, j.orientation, j.radius) for n, j in self.joints.items()}
+
+    def unpacked(self) -> Hand:
+        """This hand in the ``joints`` form (what subscribers older than 1.6 receive)."""
+        if self.packed is None:
+            return self
+        joints: dict[HandJointName, HandJoint] = {
+            cast(HandJointName, n): HandJoint.model_construct(position=p, orientation=q, radius=r)
+            for n, (p, q, r) in unpack_hand(self.packed).items()
+        }
+        return Hand.model_construct(joints=joints, packed=None)

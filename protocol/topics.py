@@ -6,6 +6,7 @@ client, so a slow client never sees a backlog; ``reliable`` topics (events) queu
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -98,6 +99,21 @@ class HmdMessage(TopicSample):
     head: Pose
     left: Hand | None = None
     right: Hand | None = None
+
+
+def _hmd_before_1_6(msg: TopicSample) -> TopicSample:
+    """A subscriber older than 1.6 knows only the ``joints`` form of a hand."""
+    assert isinstance(msg, HmdMessage)
+    if (msg.left is None or msg.left.packed is None) and (
+        msg.right is None or msg.right.packed is None
+    ):
+        return msg
+    return msg.model_copy(
+        update={
+            "left": None if msg.left is None else msg.left.unpacked(),
+            "right": None if msg.right is None else msg.right.unpacked(),
+        }
+    )
 
 
 # -- sim (1.0): ground truth of the simulated world ----------------------------------------------
@@ -196,6 +212,15 @@ class ExecutionMessage(TopicSample):
 
 
 @dataclass(frozen=True)
+class Legacy:
+    """A topic whose sample shape changed in ``minor``: ``convert`` gives older subscribers the
+    shape they know (the hub encodes each shape once per sample, whatever the subscribers)."""
+
+    minor: int
+    convert: Callable[[TopicSample], TopicSample]
+
+
+@dataclass(frozen=True)
 class Topic:
     name: str
     model: type[TopicSample]
@@ -203,6 +228,11 @@ class Topic:
     since_minor: int
     simulated_only: bool = False
     description: str = ""
+    legacy: Legacy | None = None
+
+    def shape_for(self, minor: int) -> bool:
+        """True if a subscriber speaking ``minor`` needs the legacy shape."""
+        return self.legacy is not None and minor < self.legacy.minor
 
 
 TOPICS: dict[str, Topic] = {
@@ -210,7 +240,14 @@ TOPICS: dict[str, Topic] = {
     for t in (
         Topic("status", StatusMessage, "latest", 0, description="daemon health, 1 Hz"),
         Topic("frames", FramesMessage, "latest", 0, description="requested transforms"),
-        Topic("hmd", HmdMessage, "latest", 0, description="operator head and hands"),
+        Topic(
+            "hmd",
+            HmdMessage,
+            "latest",
+            0,
+            description="operator head and hands",
+            legacy=Legacy(6, _hmd_before_1_6),
+        ),
         Topic("sim", SimMessage, "latest", 0, True, description="simulated ground truth"),
         Topic("tracking", TrackingMessage, "latest", 1, description="NDI tool poses"),
         Topic("robot_state", RobotStateMessage, "latest", 2, description="iiwa state"),

@@ -18,8 +18,10 @@ FAMILIES: dict[int, str] = {
     3: "clicker (hand-held pointer events)",
     4: "clock (server time probes answered by the client: its clock offset)",
     5: "execution (move_to_joints, plan_preview, confirm_execute, stop_motion, execution topic)",
+    6: "packed hands (hmd_pose and the hmd topic: 26 joints as base64 float32)",
 }
 MINOR = max(FAMILIES)
+PACKED_HANDS_MINOR = 6  # from 1.6, hands may be sent packed (and are forwarded as they came)
 VERSION = f"{MAJOR}.{MINOR}"
 SUPPORTED = [VERSION]
 

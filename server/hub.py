@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from protocol.codec import encode
 from protocol.framing import frame
 from protocol.messages import Encoding
-from protocol.topics import TOPICS, TopicSample
+from protocol.topics import TOPICS, Topic, TopicSample
 
 
 class Outbox:
@@ -153,6 +153,7 @@ class Subscription:
     last_sent: float = -1e18
     sent: int = 0
     key: str = ""  # latest-slot key; distinct subscriptions of a topic need distinct keys
+    minor: int = 1_000_000  # the protocol minor of the session (older ones may need a legacy shape)
 
     def __post_init__(self) -> None:
         if not self.key:
@@ -187,17 +188,19 @@ class Hub:
         self.published[topic] = self.published.get(topic, 0) + 1
         if not subs:
             return 0
-        latest = TOPICS[topic].qos == "latest"
-        frames: dict[Encoding, bytes] = {}
+        spec = TOPICS[topic]
+        latest = spec.qos == "latest"
+        frames: dict[tuple[Encoding, bool], bytes] = {}
         now = self.clock()
         n = 0
         for sub in list(subs):
             # rate_hz thins latest-only samples; reliable events are never dropped
             if latest and sub.min_interval and now - sub.last_sent < sub.min_interval:
                 continue
-            data = frames.get(sub.encoding)
+            key = (sub.encoding, spec.shape_for(sub.minor))
+            data = frames.get(key)
             if data is None:
-                data = frames[sub.encoding] = frame(encode(msg, sub.encoding))
+                data = frames[key] = frame(encode(_shaped(spec, msg, key[1]), sub.encoding))
             if latest:
                 sub.outbox.put_latest(sub.key, data)
             else:
@@ -209,9 +212,14 @@ class Hub:
 
     def send_to(self, sub: Subscription, msg: TopicSample) -> None:
         """Deliver one sample to one subscription (per-subscription topics such as frames)."""
-        data = frame(encode(msg, sub.encoding))
-        if TOPICS[sub.topic].qos == "latest":
+        spec = TOPICS[sub.topic]
+        data = frame(encode(_shaped(spec, msg, spec.shape_for(sub.minor)), sub.encoding))
+        if spec.qos == "latest":
             sub.outbox.put_latest(sub.key, data)
         else:
             sub.outbox.put_reliable(data)
         sub.sent += 1
+
+
+def _shaped(spec: Topic, msg: TopicSample, legacy: bool) -> TopicSample:
+    return spec.legacy.convert(msg) if legacy and spec.legacy is not None else msg

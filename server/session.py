@@ -537,6 +537,7 @@ class ClientSession:
             outbox=self.outbox,
             encoding=self.encoding,
             min_interval=(1.0 / msg.rate_hz) if (msg.rate_hz and msg.topic != "frames") else 0.0,
+            minor=self.minor,
         )
         self.subs[msg.topic] = sub
         self.send(Subscribed(reply_to=msg.id, topic=msg.topic))

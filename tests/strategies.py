@@ -30,6 +30,31 @@ def unit_quaternions(draw: st.DrawFn) -> tuple[float, float, float, float]:
     return (v[0] / n, v[1] / n, v[2] / n, v[3] / n)
 
 
+@st.composite
+def packed_hands(draw: st.DrawFn) -> str:
+    """A valid packed hand: some joints tracked (finite rows), the others untracked (NaN)."""
+    pos = st.tuples(*[st.floats(-10.0, 10.0, width=32)] * 3)
+    rows = draw(
+        st.dictionaries(
+            st.sampled_from(common.HAND_JOINTS),
+            st.tuples(pos, unit_quaternions(), st.floats(0.0, common._RADIUS_MAX, width=32)),
+            max_size=len(common.HAND_JOINTS),
+        )
+    )
+    return common.pack_hand(rows)
+
+
+def hands() -> st.SearchStrategy[common.Hand]:
+    """A hand in either form (exactly one of ``joints`` and ``packed``)."""
+    joints = st.dictionaries(
+        st.sampled_from(common.HAND_JOINTS), model_strategy(common.HandJoint), max_size=3
+    )
+    return st.one_of(
+        joints.map(lambda j: common.Hand.model_validate({"joints": j})),
+        packed_hands().map(lambda p: common.Hand.model_validate({"packed": p})),
+    )
+
+
 def _bounds(metadata: list[Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for m in metadata:
@@ -61,6 +86,10 @@ def strategy(tp: Any, metadata: list[Any] | None = None) -> st.SearchStrategy[An
         return st.none()
     if _is_quaternion(metadata):
         return unit_quaternions()
+    if any(getattr(m, "func", None) is common._check_packed for m in metadata):
+        return packed_hands()
+    if tp is common.Hand:
+        return hands()
     b = _bounds(metadata)
     if isinstance(tp, type) and issubclass(tp, BaseModel):
         return model_strategy(tp)

@@ -26,6 +26,7 @@ from clients.unity_stub import motion
 from clients.unity_stub.client import StubClient, StubError
 from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS, scenario
 from clients.unity_stub.unity import Vec3, quat_conj, rotate
+from protocol.version import PACKED_HANDS_MINOR
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,6 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
     h.add_argument(
         "--force-lease", action="store_true", help="take the control lease from another operator"
+    )
+    h.add_argument(
+        "--joints-form",
+        action="store_true",
+        help="send hands as named joints (the 1.0 form) instead of packed (1.6)",
     )
     le = sub.add_parser("lease", help="take the control lease and hold it until Ctrl-C")
     le.add_argument("--force", action="store_true", help="take it from a silent holder")
@@ -195,8 +201,14 @@ async def cmd_hmd(args: argparse.Namespace) -> int:
         period = 1.0 / args.rate
         t_start = time.monotonic()
         sent = 0
+        packed = c.minor >= PACKED_HANDS_MINOR and not args.joints_form
         for msg in scenario(
-            args.scenario, args.rate, args.duration, t0=time.time(), patient_in_w=target
+            args.scenario,
+            args.rate,
+            args.duration,
+            t0=time.time(),
+            patient_in_w=target,
+            packed=packed,
         ):
             if not c.connected:
                 await c.wait_connected(timeout=30.0)

@@ -286,6 +286,13 @@ class StubClient:
     def connected(self) -> bool:
         return self._connected.is_set()
 
+    @property
+    def minor(self) -> int:
+        """The protocol minor both sides speak (from ``welcome``; 0 before it)."""
+        if self.welcome is None:
+            return 0
+        return int(str(self.welcome.get("version", "1.0")).partition(".")[2] or 0)
+
     async def close(self) -> None:
         self._closed = True
         if self._writer is not None:

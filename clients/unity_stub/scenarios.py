@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from clients.unity_stub.unity import Quat, Vec3, quat_axis_angle, quat_mul, rotate
-from protocol.common import HAND_JOINTS
+from protocol.common import HAND_JOINTS, pack_hand
 
 JOINTS = HAND_JOINTS  # the 26 OpenXR joint names, palm first
 assert len(JOINTS) == 26
@@ -134,7 +134,17 @@ SCENARIOS: dict[str, Callable[[float, Vec3], OperatorPose]] = {
 }
 
 
-def hmd_pose_message(pose: OperatorPose, stamp: float) -> dict[str, Any]:
+def _hand(joints: dict[str, dict[str, Any]], packed: bool) -> dict[str, Any]:
+    if not packed:
+        return {"joints": joints}
+    rows = {
+        n: (tuple(j["position"]), tuple(j["orientation"]), j["radius"]) for n, j in joints.items()
+    }
+    return {"packed": pack_hand(rows)}
+
+
+def hmd_pose_message(pose: OperatorPose, stamp: float, packed: bool = False) -> dict[str, Any]:
+    """One ``hmd_pose``; ``packed``: hands in the 1.6 packed form (what a headset should send)."""
     q_head = quat_mul(
         quat_axis_angle((0.0, 1.0, 0.0), pose.head_yaw),
         quat_axis_angle((1.0, 0.0, 0.0), pose.head_pitch),
@@ -151,8 +161,8 @@ def hmd_pose_message(pose: OperatorPose, stamp: float) -> dict[str, Any]:
             "frame": "W",
             "stamp": stamp,
         },
-        "left": {"joints": hand_joints(pose.left_wrist, q_left, "left", pose.curl)},
-        "right": {"joints": hand_joints(pose.right_wrist, q_right, "right", pose.curl)},
+        "left": _hand(hand_joints(pose.left_wrist, q_left, "left", pose.curl), packed),
+        "right": _hand(hand_joints(pose.right_wrist, q_right, "right", pose.curl), packed),
     }
 
 
@@ -162,8 +172,10 @@ def scenario(
     duration_s: float | None = None,
     t0: float = 0.0,
     patient_in_w: Vec3 = DEFAULT_PATIENT_IN_W,
+    packed: bool = False,
 ) -> Iterator[dict[str, Any]]:
-    """``hmd_pose`` messages at ``rate_hz``; stamps start at ``t0`` (seconds)."""
+    """``hmd_pose`` messages at ``rate_hz``; stamps start at ``t0`` (seconds); ``packed`` hands
+    (protocol 1.6) or the ``joints`` form."""
     try:
         fn = SCENARIOS[name]
     except KeyError:
@@ -171,5 +183,5 @@ def scenario(
     i = 0
     while duration_s is None or i / rate_hz <= duration_s:
         t = i / rate_hz
-        yield hmd_pose_message(fn(t, patient_in_w), t0 + t)
+        yield hmd_pose_message(fn(t, patient_in_w), t0 + t, packed)
         i += 1
