@@ -8,8 +8,9 @@ from __future__ import annotations
 from server.services.base import Service
 from server.services.execution import ExecutionService
 from server.services.hmd import HmdService
+from server.services.slicer import SlicerService
 
-SERVICES: tuple[type[Service], ...] = (HmdService, ExecutionService)
+SERVICES: tuple[type[Service], ...] = (HmdService, ExecutionService, SlicerService)
 
 
 def service_classes() -> dict[str, type[Service]]:
