@@ -138,6 +138,15 @@ def _bridge(d: Any) -> SlicerService:
     return s
 
 
+async def _tracking_bridge(make_daemon: MakeDaemon) -> tuple[Any, SlicerService]:
+    """A daemon with the simulated tracker and the bridge (no mesh), the clicker in view."""
+    d = await make_daemon(
+        **SIM_TRACKER, **{"services.slicer.port": 0, "services.slicer.anatomy": "none"}
+    )
+    await until(lambda: d.frames.edge("N", "O_clicker") is not None, 10.0, "the clicker marker")
+    return d, _bridge(d)
+
+
 async def _wait_message(client: pyigtl.OpenIGTLinkClient, name: str) -> Any:
     return await asyncio.to_thread(client.wait_for_message, name, 10.0)
 
@@ -145,11 +154,7 @@ async def _wait_message(client: pyigtl.OpenIGTLinkClient, name: str) -> Any:
 async def test_slicer_sees_the_tracked_tools_where_the_frame_graph_has_them(
     make_daemon: MakeDaemon,
 ) -> None:
-    d = await make_daemon(
-        **SIM_TRACKER, **{"services.slicer.port": 0, "services.slicer.anatomy": "none"}
-    )
-    bridge = _bridge(d)
-    await until(lambda: d.frames.edge("N", "O_clicker") is not None, 10.0, "the clicker marker")
+    d, bridge = await _tracking_bridge(make_daemon)
     client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=bridge.port)
     try:
         target = tf.translation(0.012, -0.034, 0.056) @ tf.rot_axis((1, 2, 3), 0.7)
@@ -221,11 +226,7 @@ async def test_slicer_gets_the_anatomy_once_and_device_status(make_daemon: MakeD
 async def test_a_peer_sending_garbage_is_closed_and_the_others_keep_streaming(
     make_daemon: MakeDaemon,
 ) -> None:
-    d = await make_daemon(
-        **SIM_TRACKER, **{"services.slicer.port": 0, "services.slicer.anatomy": "none"}
-    )
-    bridge = _bridge(d)
-    await until(lambda: d.frames.edge("N", "O_clicker") is not None, 10.0, "the clicker marker")
+    _, bridge = await _tracking_bridge(make_daemon)
     r_bad, w_bad = await asyncio.open_connection("127.0.0.1", bridge.port)
     w_bad.write(frame("TRANSFORM", "T", b"\0" * 48, crc=1))  # a checksum that does not match
     async with asyncio.timeout(10.0):
