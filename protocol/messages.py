@@ -22,15 +22,27 @@ from protocol.execution import (
     StopAck,
     StopMotion,
 )
+from protocol.navigation import (
+    ClearTarget,
+    GetMesh,
+    MeshChunk,
+    MeshInfo,
+    SetTarget,
+    SimClicker,
+    SimClickerAck,
+    TargetState,
+)
 from protocol.topics import (
     ClickerMessage,
     ExecutionMessage,
     FrameSample,
     FramesMessage,
     HmdMessage,
+    InstrumentPreviewMessage,
     RobotStateMessage,
     SimMessage,
     StatusMessage,
+    TargetMessage,
     TopicName,
     TrackingMessage,
 )
@@ -227,6 +239,10 @@ ClientMessage = Annotated[
     | MoveToJoints
     | ConfirmExecute
     | StopMotion
+    | SetTarget
+    | ClearTarget
+    | GetMesh
+    | SimClicker
     | Bye,
     Field(discriminator="type"),
 ]
@@ -243,6 +259,10 @@ ServerMessage = Annotated[
     | PlanPreview
     | ExecutionStarted
     | StopAck
+    | TargetState
+    | MeshInfo
+    | MeshChunk
+    | SimClickerAck
     | Bye
     | StatusMessage
     | FramesMessage
@@ -251,7 +271,9 @@ ServerMessage = Annotated[
     | TrackingMessage
     | RobotStateMessage
     | ClickerMessage
-    | ExecutionMessage,
+    | ExecutionMessage
+    | TargetMessage
+    | InstrumentPreviewMessage,
     Field(discriminator="type"),
 ]
 

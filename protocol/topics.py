@@ -195,6 +195,10 @@ class ExecutionMessage(TopicSample):
     session_id: str | None = Field(default=None, description="the session that caused it")
 
 
+# -- target, instrument_preview (1.7): navigation; the models live with their family ------------
+from protocol.navigation import InstrumentPreviewMessage, TargetMessage  # noqa: E402
+
+
 @dataclass(frozen=True)
 class Topic:
     name: str
@@ -216,11 +220,28 @@ TOPICS: dict[str, Topic] = {
         Topic("robot_state", RobotStateMessage, "latest", 2, description="iiwa state"),
         Topic("clicker", ClickerMessage, "reliable", 3, description="clicker events"),
         Topic("execution", ExecutionMessage, "reliable", 5, description="plan states, progress"),
+        Topic("target", TargetMessage, "latest", 7, description="clicker ray hit and target"),
+        Topic(
+            "instrument_preview",
+            InstrumentPreviewMessage,
+            "latest",
+            7,
+            description="instrument pose for the target",
+        ),
     )
 }
 
 TopicName = Literal[
-    "status", "frames", "hmd", "sim", "tracking", "robot_state", "clicker", "execution"
+    "status",
+    "frames",
+    "hmd",
+    "sim",
+    "tracking",
+    "robot_state",
+    "clicker",
+    "execution",
+    "target",
+    "instrument_preview",
 ]
 
 __all__ = [
@@ -229,9 +250,11 @@ __all__ = [
     "ExecutionMessage",
     "FramesMessage",
     "HmdMessage",
+    "InstrumentPreviewMessage",
     "RobotStateMessage",
     "SimMessage",
     "StatusMessage",
+    "TargetMessage",
     "Topic",
     "TopicName",
     "TrackingMessage",

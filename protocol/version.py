@@ -18,6 +18,8 @@ FAMILIES: dict[int, str] = {
     3: "clicker (hand-held pointer events)",
     4: "clock (server time probes answered by the client: its clock offset)",
     5: "execution (move_to_joints, plan_preview, confirm_execute, stop_motion, execution topic)",
+    7: "navigation (target and instrument_preview topics, set_target, clear_target, get_mesh "
+    "on the bulk lane, sim_clicker)",
 }
 MINOR = max(FAMILIES)
 VERSION = f"{MAJOR}.{MINOR}"

@@ -10,6 +10,13 @@ All poses are 4x4, metres, with the tracker frame ``N`` as the root. The default
 a table with the patient's head at its end, the iiwa on a stand beside it, a Polaris on a tripod
 looking at the table, and an operator standing on the other side.
 
+The patient's anatomy (the navigation meshes, in their image frame ``MRI``) lies on the table at
+the patient's position: :data:`ANATOMY_IN_ROOM` places the head phantom supine (face up, the top
+of the head towards the table's end, room +x) or, for the femoroplasty scene, the right femur
+supine with its hip centre there. ``T_O_head_MRI`` (the true patient registration) follows from
+the placement and the patient marker's pose, so a probe ray in the simulated world meets the true
+surface where the same ray, mapped into ``MRI``, meets the mesh.
+
 Thread-safe: an FRI simulator may run in its own thread.
 """
 
@@ -35,6 +42,23 @@ MARKER_FRAME = {
     "hmd": "O_holo",
     "reference": "O_ref",
 }
+
+
+HEAD_CENTRE_IN_ROOM = (0.0, 0.0, 0.95)
+
+
+def _supine(rx: tuple[float, ...], ry: tuple[float, ...], rz: tuple[float, ...]) -> Mat4:
+    """The anatomy at the head's place on the table, its axes x, y, z along room ``rx, ry, rz``."""
+    return tf.from_rotation_translation(np.column_stack([rx, ry, rz]), HEAD_CENTRE_IN_ROOM)
+
+
+ANATOMY_IN_ROOM: dict[str, Mat4] = {
+    # MNI RAS: right -> room +y, anterior -> room +z (face up), superior -> room +x
+    "head": _supine((0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0)),
+    # OpenSim right femur: anterior -> room +z, up the shaft -> room +x, lateral (right) -> +y
+    "femur": _supine((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+}
+"""``T_room_MRI`` of each simulated anatomy (room frame: z up, floor at 0)."""
 
 
 def _room_scene() -> dict[str, Mat4]:
@@ -94,13 +118,15 @@ class SimWorld:
     occluded: set[str] = field(default_factory=set)
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
 
+    anatomy: str = "head"  # which of ANATOMY_IN_ROOM lies on the table
+
     @classmethod
     def default(cls) -> SimWorld:
         s = _room_scene()
         head_pose = tf.look_at(  # operator standing at the W origin, looking at the patient
             eye=(0.0, 0.0, 0.0), target=(0.0, -0.5, -1.0), up=(0, 1, 0), forward_axis="-z"
         )
-        return cls(
+        world = cls(
             T_N_robot_base=s["robot_base"],
             T_N_W=s["W"],
             T_N_O_head=s["O_head"],
@@ -109,6 +135,8 @@ class SimWorld:
             T_N_room=s["R"],
             T_W_H=head_pose,
         )
+        world.set_anatomy("head")
+        return world
 
     # -- writers (simulators, HMD stream, tests) --------------------------------------------
     def set_joint_positions(self, q: np.ndarray) -> None:
@@ -123,6 +151,20 @@ class SimWorld:
         with self._lock:
             self.T_W_H = m.copy()
             self.head_stamp = float(stamp)
+
+    def set_anatomy(self, name: str) -> None:
+        """Lay ``name`` (a key of ANATOMY_IN_ROOM) on the table: the true ``O_head <- MRI``."""
+        if name not in ANATOMY_IN_ROOM:
+            raise ValueError(f"unknown anatomy {name!r}; one of {sorted(ANATOMY_IN_ROOM)}")
+        with self._lock:
+            T_N_MRI = self.T_N_room @ ANATOMY_IN_ROOM[name]
+            self.T_O_head_MRI = tf.invert(self.T_N_O_head) @ T_N_MRI
+            self.anatomy = name
+
+    def T_N_MRI(self) -> Mat4:
+        """The true pose of the anatomy's image frame in the tracker frame."""
+        with self._lock:
+            return self.T_N_O_head @ self.T_O_head_MRI
 
     def set_clicker_pose(self, T_N_O_clicker: Mat4) -> None:
         m = tf.validate(T_N_O_clicker, "T_N_O_clicker")
