@@ -185,6 +185,7 @@ class ClickerService(DeviceService):
         self._listener: ClickerListener | None = None
         self._sim_task: asyncio.Task[Any] | None = None
         self._sim_stop = asyncio.Event()
+        self._sim_target: tuple[str, int, bytes] | None = None  # host, port, key
         self._state = "new"
         self._fault = ""
         self.events_sent = 0
@@ -232,6 +233,7 @@ class ClickerService(DeviceService):
         if sim_key is not None:
             target = "127.0.0.1" if addr[0] in ("0.0.0.0", "") else addr[0]
             target = "::1" if target == "::" else target
+            self._sim_target = (target, addr[1], sim_key)
             self._sim_task = asyncio.create_task(
                 self._run_sim(target, addr[1], sim_key), name="clicker-sim"
             )
@@ -302,16 +304,49 @@ class ClickerService(DeviceService):
             self._rate.mark(self._ctx.clock(), listener.receiver.stats.accepted)
             await asyncio.sleep(0.25)
 
-    async def _run_sim(self, host: str, port: int, key: bytes) -> None:
+    async def play_script(self, script: Script) -> None:
+        """Simulated mode: the simulated clicker reboots and plays ``script`` (then idles).
+
+        A reboot, as the firmware does it: the next sequence block, ``time_ms`` from 0, so the
+        receiver re-learns the device's clock (tests and ``rams-stub`` script gestures this way).
+        """
+        if self._sim_target is None or self._listener is None:
+            raise RuntimeError("the clicker is not simulated here")
+        if self._sim_task is not None:
+            self._sim_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._sim_task
+        last = self._listener.receiver.last_seqs().get(self.config.sim_device_id)
+        block = 0 if last is None else ((last & 0xFFFF_FFFF) >> 16) + 1
+        host, port, key = self._sim_target
+        self._sim_task = asyncio.create_task(
+            self._run_sim(host, port, key, script, seq_start=(block & 0xFFFF) << 16),
+            name="clicker-sim",
+        )
+
+    async def _run_sim(
+        self, host: str, port: int, key: bytes, script: Script | None = None, seq_start: int = 1
+    ) -> None:
         try:
-            await run_simulator(
+            sim = await run_simulator(
                 host,
                 port,
                 device_id=self.config.sim_device_id,
                 key=key,
-                script=Script.parse(self.config.sim_script),
+                script=script or Script.parse(self.config.sim_script),
+                seq_start=max(1, seq_start),
                 stop=self._sim_stop,
             )
+            if script is not None and not self._sim_stop.is_set():  # played: idle on (a reboot)
+                await run_simulator(
+                    host,
+                    port,
+                    device_id=self.config.sim_device_id,
+                    key=key,
+                    script=Script.parse("idle:1,loop"),
+                    seq_start=(((sim.seq >> 16) + 1) & 0xFFFF) << 16 or 1,
+                    stop=self._sim_stop,
+                )
         except asyncio.CancelledError:
             raise
         except Exception:
