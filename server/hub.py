@@ -4,11 +4,17 @@
 client gets the newest pose and never a backlog. ``reliable`` messages (replies, alerts, events)
 queue up to a bound; a client that stays over the bound for ``slow_timeout`` seconds is
 disconnected by its session. Every sample is encoded once per encoding, not once per client.
+
+The ``bulk`` lane (mesh chunks) is the lowest priority: a bulk frame leaves only when no latest
+or reliable frame is waiting and the transport's buffer is below its high-water mark, one frame
+per write, so a pose sample waits behind at most one bulk frame already handed to the transport.
+Its producer keeps it short (``bulk_len``, ``wait_bulk_room``): bulk frames are never dropped.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from collections import deque
 from collections.abc import Callable
@@ -18,6 +24,9 @@ from protocol.codec import encode
 from protocol.framing import frame
 from protocol.messages import Encoding
 from protocol.topics import TOPICS, TopicSample
+
+BULK_POLL_S = 0.002
+"""With bulk frames waiting and the transport over its high-water mark, look again this often."""
 
 
 class Outbox:
@@ -42,6 +51,10 @@ class Outbox:
         self._clock = clock
         self._latest: dict[str, bytes] = {}
         self._reliable: deque[bytes] = deque()
+        self._bulk: deque[bytes] = deque()
+        self._bulk_room = asyncio.Event()
+        self._bulk_room.set()
+        self.bulk_sent = 0  # bulk frames handed to the transport
         self._event = asyncio.Event()
         self.over_since: float | None = None
         self.overwritten = 0  # latest samples replaced before they were sent
@@ -107,6 +120,34 @@ class Outbox:
         self._event.set()
         return len(self._reliable) <= self.hard_limit
 
+    def put_bulk(self, data: bytes) -> None:
+        """Queue a bulk frame: it goes when nothing else waits and the transport has room."""
+        if self.closed:
+            return
+        self._bulk.append(data)
+        self._bulk_room.clear()
+        self._event.set()
+
+    @property
+    def bulk_len(self) -> int:
+        return len(self._bulk)
+
+    async def wait_bulk_room(self, below: int) -> None:
+        """Return once fewer than ``below`` bulk frames wait (or the outbox is closed)."""
+        while not self.closed and len(self._bulk) >= below:
+            self._bulk_room.clear()
+            await self._bulk_room.wait()
+
+    def _transport_has_room(self) -> bool:
+        t = self._transport
+        return t is None or t.get_write_buffer_size() < self._high_water
+
+    def _pop_bulk(self) -> list[bytes]:
+        data = self._bulk.popleft()
+        self.bulk_sent += 1
+        self._bulk_room.set()
+        return [data]
+
     def over_for(self) -> float:
         """Seconds the reliable queue has been above its bound (0 if not)."""
         return 0.0 if self.over_since is None else self._clock() - self.over_since
@@ -131,16 +172,26 @@ class Outbox:
         return out
 
     async def get(self, budget: int = 65536) -> list[bytes]:
+        """The next frames to write: latest and reliable first; else one bulk frame, once the
+        transport's buffer is below its high-water mark."""
         while True:
             if self.closed:
                 return []
             if self._latest or self._reliable:
                 return self.pop_batch(budget)
+            if self._bulk and self._transport_has_room():
+                return self._pop_bulk()
             self._event.clear()
-            await self._event.wait()
+            if self._bulk:  # over the high-water mark: look again soon (or on a new frame)
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._event.wait(), BULK_POLL_S)
+            else:
+                await self._event.wait()
 
     def close(self) -> None:
         self.closed = True
+        self._bulk.clear()
+        self._bulk_room.set()
         self._event.set()
 
 

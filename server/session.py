@@ -388,6 +388,10 @@ class ClientSession:
         if not self.outbox.put_reliable(codec.encode_frame(msg, self.encoding)):
             self._abort("slow_consumer: reliable queue overflow")
 
+    def send_bulk(self, msg: BaseModel) -> None:
+        """Queue a bulk frame (a mesh chunk): sent only when nothing else waits (``Outbox``)."""
+        self.outbox.put_bulk(codec.encode_frame(msg, self.encoding))
+
     # -- dispatch ------------------------------------------------------------------------------
     def _dispatch(self, msg: BaseModel) -> None:
         kind = str(getattr(msg, "type", ""))
