@@ -72,6 +72,8 @@ def strategy(tp: Any, metadata: list[Any] | None = None) -> st.SearchStrategy[An
         return st.sampled_from(list(tp))
     if tp is bool:
         return st.booleans()
+    if tp is bytes:
+        return st.binary(max_size=64)
     if tp is int:
         lo = b.get("ge", (b["gt"] + 1) if "gt" in b else -(2**31))
         hi = b.get("le", (b["lt"] - 1) if "lt" in b else 2**31)

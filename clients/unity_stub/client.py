@@ -79,7 +79,16 @@ class Subscription:
         await self.client.unsubscribe(self.topic)
 
 
-LATEST_TOPICS = {"status", "frames", "hmd", "sim", "tracking", "robot_state"}
+LATEST_TOPICS = {
+    "status",
+    "frames",
+    "hmd",
+    "sim",
+    "tracking",
+    "robot_state",
+    "target",
+    "instrument_preview",
+}
 
 
 def encode_payload(msg: dict[str, Any], encoding: str) -> bytes:
@@ -137,6 +146,7 @@ class StubClient:
         self._ids = itertools.count(1)
         self._pending: dict[int, asyncio.Future[dict[str, Any]]] = {}
         self._subs: dict[str, Subscription] = {}
+        self._handlers: dict[str, Callable[[dict[str, Any]], None]] = {}
         self._writer: asyncio.StreamWriter | None = None
         self._reader_task: asyncio.Task[None] | None = None
         self._keepalive_task: asyncio.Task[None] | None = None
@@ -275,9 +285,20 @@ class StubClient:
         if kind == "error":
             self.errors.append(msg)
             return
+        handler = self._handlers.get(str(kind))
+        if handler is not None:
+            handler(msg)
+            return
         sub = self._subs.get(str(kind))
         if sub is not None:
             sub._put(msg)
+
+    def on(self, kind: str, handler: Callable[[dict[str, Any]], None] | None) -> None:
+        """Pass every unsolicited message of ``kind`` (e.g. ``mesh_chunk``) to ``handler``."""
+        if handler is None:
+            self._handlers.pop(kind, None)
+        else:
+            self._handlers[kind] = handler
 
     async def wait_connected(self, timeout: float = 10.0) -> None:
         await asyncio.wait_for(self._connected.wait(), timeout)
