@@ -27,7 +27,6 @@ from server.app import Daemon
 from server.config import load_config
 from server.navigation.closest_point import closest_point
 from server.services.navigation import SIMULATED_TRUTH, NavigationService, builtin_scene
-from server.wire import matrix_of
 from tests.conftest import DEVICES_OFF, RawPeer
 from tests.waiting import until
 
@@ -94,8 +93,10 @@ async def test_scripted_clicker_point_press_nudge_sets_a_target_near_the_true_su
         assert np.linalg.norm(true_hit - aim) < 1e-6  # the true ray meets the surface at the aim
         hover = await sample_where(
             target,
-            lambda m: m["hover"]["hit"]
-            and np.linalg.norm(np.array(m["hover"]["spot"]["point"]) - true_hit) < 0.01,
+            lambda m: (
+                m["hover"]["hit"]
+                and np.linalg.norm(np.array(m["hover"]["spot"]["point"]) - true_hit) < 0.01
+            ),
         )
         assert hover["registration"] == SIMULATED_TRUTH and hover.get("target") is None
         assert hover["hover"]["distance_m"] == pytest.approx(0.06, abs=0.005)
@@ -114,7 +115,9 @@ async def test_scripted_clicker_point_press_nudge_sets_a_target_near_the_true_su
         assert closest_point(head, p_sel).distance < 1e-9
         # nudge: the stick held right at 0.8 for 0.6 s, gain 5 mm/s at full deflection
         await op.request({"type": "sim_clicker", "script": "stick:0.6:0.8:0,idle:0.3"})
-        moved = await sample_where(target, lambda m: (m.get("target") or {}).get("source") == "nudge")
+        moved = await sample_where(
+            target, lambda m: (m.get("target") or {}).get("source") == "nudge"
+        )
         await asyncio.sleep(1.0)  # the stick returns to the centre: the nudge ends
         last = await target.next()
         p_end = np.array(last["target"]["spot"]["point"])
@@ -203,8 +206,8 @@ async def test_named_and_mri_targets_with_overlay_and_robot_frames(sim: Daemon) 
         pv = await sample_where(
             preview, lambda m: m.get("tool_base") is not None and m["entry"][0] > 0.0
         )
-        want = tf.invert(d.world.T_N_robot_base) @ d.world.T_N_MRI() @ matrix_of_pose(
-            pv["tool_mri"]
+        want = (
+            tf.invert(d.world.T_N_robot_base) @ d.world.T_N_MRI() @ matrix_of_pose(pv["tool_mri"])
         )
         np.testing.assert_allclose(matrix_of_pose(pv["tool_base"]), want, atol=2e-3)
         m = await sample_where(target, lambda m: m["w_available"])
@@ -332,7 +335,7 @@ async def test_get_mesh_chunks_reassemble_to_the_mesh(sim: Daemon, encoding: str
     assert hashlib.sha256(mesh.blob).hexdigest() == mesh.info["sha256"]
 
 
-# -- a user's mesh: loaded in a worker with progress, or a fault naming the file --------------------
+# -- a user's mesh: loaded in a worker with progress, or a fault naming the file ------------------
 
 
 async def test_a_user_mesh_loads_in_a_worker_and_a_bad_one_is_a_clear_fault(
@@ -353,6 +356,7 @@ async def test_a_user_mesh_loads_in_a_worker_and_a_bad_one_is_a_clear_fault(
             return svc.status().state == "ready"
 
         await until(ready, 30.0, "the user's mesh to be prepared")
+        assert "loading" in seen  # status said so while the worker prepared it
         assert svc.anatomy is not None and svc.anatomy.name == str(good)
         async with StubClient(port=d.port, name="op", role="operator") as op:
             r = await op.request({"type": "set_target", "mri": [0.0, 0.0, 0.2]})
@@ -376,4 +380,3 @@ async def test_a_user_mesh_loads_in_a_worker_and_a_bad_one_is_a_clear_fault(
             assert e.value.code == "unavailable" and str(bad) in e.value.message
     finally:
         await d.stop()
-
