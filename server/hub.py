@@ -6,15 +6,17 @@ queue up to a bound; a client that stays over the bound for ``slow_timeout`` sec
 disconnected by its session. Every sample is encoded once per encoding, not once per client.
 
 The ``bulk`` lane (mesh chunks) is the lowest priority: a bulk frame leaves only when no latest
-or reliable frame is waiting and the transport's buffer is below its high-water mark, one frame
-per write, so a pose sample waits behind at most one bulk frame already handed to the transport.
-Its producer keeps it short (``bulk_len``, ``wait_bulk_room``): bulk frames are never dropped.
+or reliable frame is waiting and the bytes in flight (the transport's buffer, plus the kernel's
+unsent send queue when the session can read it) are below ``BULK_IN_FLIGHT_BYTES`` and the
+high-water mark, one frame per write. So a pose sample waits behind at most that much bulk data
+plus one frame, however slow the link (a WLAN link's queue builds in the kernel's send buffer).
+Its producer keeps the lane short (``bulk_len``, ``wait_bulk_room``): bulk frames are never
+dropped.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import time
 from collections import deque
 from collections.abc import Callable
@@ -25,8 +27,10 @@ from protocol.framing import frame
 from protocol.messages import Encoding
 from protocol.topics import TOPICS, TopicSample
 
-BULK_POLL_S = 0.002
-"""With bulk frames waiting and the transport over its high-water mark, look again this often."""
+BULK_POLL_S = 0.001
+"""With bulk frames waiting and too many bytes in flight, look again this often."""
+BULK_IN_FLIGHT_BYTES = 16384
+"""Bulk frames wait while this much is buffered for the client (user space + kernel)."""
 
 
 class Outbox:
@@ -43,8 +47,11 @@ class Outbox:
         clock: Callable[[], float] = time.monotonic,
         transport: asyncio.WriteTransport | None = None,
         high_water: int = 0,
+        unsent: Callable[[], int] | None = None,
     ) -> None:
+        """``unsent``: bytes the kernel still holds for the client (Linux ``SIOCOUTQ``)."""
         self.limit = limit
+        self._unsent = unsent
         self._transport = transport
         self._high_water = high_water
         self.hard_limit = 4 * limit
@@ -138,9 +145,20 @@ class Outbox:
             self._bulk_room.clear()
             await self._bulk_room.wait()
 
+    def in_flight(self) -> int:
+        """Bytes handed over for this client and not yet sent (transport buffer + kernel)."""
+        t = self._transport
+        if t is None:
+            return 0
+        return t.get_write_buffer_size() + (self._unsent() if self._unsent is not None else 0)
+
     def _transport_has_room(self) -> bool:
         t = self._transport
-        return t is None or t.get_write_buffer_size() < self._high_water
+        if t is None:
+            return True
+        return self.in_flight() < min(
+            BULK_IN_FLIGHT_BYTES, self._high_water or BULK_IN_FLIGHT_BYTES
+        )
 
     def _pop_bulk(self) -> list[bytes]:
         data = self._bulk.popleft()
@@ -181,11 +199,10 @@ class Outbox:
                 return self.pop_batch(budget)
             if self._bulk and self._transport_has_room():
                 return self._pop_bulk()
-            self._event.clear()
-            if self._bulk:  # over the high-water mark: look again soon (or on a new frame)
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._event.wait(), BULK_POLL_S)
+            if self._bulk:  # too much in flight: look again soon (no event says it drained)
+                await asyncio.sleep(BULK_POLL_S)
             else:
+                self._event.clear()
                 await self._event.wait()
 
     def close(self) -> None:

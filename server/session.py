@@ -74,6 +74,7 @@ class ClientSession:
             daemon.clock,
             transport=writer.transport,
             high_water=cfg.write_buffer_bytes,
+            unsent=_kernel_unsent(writer),
         )
         self.client = "?"
         self.role = Role.viewer
@@ -565,6 +566,28 @@ class ClientSession:
             self.daemon.hub.send_to(sub, msg)
             next_t += period
             await asyncio.sleep(max(0.0, next_t - loop.time()))
+
+
+def _kernel_unsent(writer: asyncio.StreamWriter) -> Callable[[], int] | None:
+    """Bytes in the socket's kernel send queue (Linux ``SIOCOUTQ``), for the bulk lane."""
+    import fcntl
+    import struct
+    import termios
+
+    sock = writer.get_extra_info("socket")
+    request = getattr(termios, "TIOCOUTQ", None)  # SIOCOUTQ on a socket
+    if sock is None or request is None:
+        return None
+    fd = sock.fileno()
+    buf = bytes(4)
+
+    def unsent() -> int:
+        try:
+            return int(struct.unpack("i", fcntl.ioctl(fd, request, buf))[0])
+        except OSError:
+            return 0
+
+    return unsent
 
 
 def _request_id(payload: bytes, encoding: Encoding) -> int | None:

@@ -327,7 +327,9 @@ async def test_get_mesh_chunks_reassemble_to_the_mesh(sim: Daemon, encoding: str
         dl = MeshDownload(c)
         mesh = await dl.get("cortex", timeout=20.0)
     assert mesh.info["frame"] == "MRI" and mesh.info["units"] == "m"
-    assert mesh.info["chunks"] == math.ceil(mesh.info["total_bytes"] / 65536) > 1
+    size = nav(sim).config.mesh_chunk_bytes
+    assert mesh.info["chunk_bytes"] == size
+    assert mesh.info["chunks"] == math.ceil(mesh.info["total_bytes"] / size) > 1
     np.testing.assert_array_equal(mesh.vertices, cortex.vertices.astype(np.float32))
     np.testing.assert_array_equal(mesh.faces, cortex.faces)
     n = np.linalg.norm(mesh.normals, axis=1)

@@ -152,7 +152,7 @@ class NavigationConfig(ServiceConfig):
         default_factory=lambda: [0.0, 0.0, 0.28], description="bit tip in the flange frame"
     )
     mesh_chunk_bytes: int = Field(
-        default=65536, ge=4096, le=1 << 20, description="bytes of mesh per mesh_chunk"
+        default=8192, ge=1024, le=1 << 20, description="bytes of mesh per mesh_chunk"
     )
     seed_simulated_registration: bool = Field(
         default=True, description="simulated mode: O_head <- MRI from the truth until registered"
