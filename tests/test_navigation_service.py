@@ -209,7 +209,10 @@ async def test_named_and_mri_targets_with_overlay_and_robot_frames(sim: Daemon) 
         want = (
             tf.invert(d.world.T_N_robot_base) @ d.world.T_N_MRI() @ matrix_of_pose(pv["tool_mri"])
         )
-        np.testing.assert_allclose(matrix_of_pose(pv["tool_base"]), want, atol=2e-3)
+        got = matrix_of_pose(pv["tool_base"])
+        # the tracked patient marker's noise: 2 mm in position, half a degree in rotation
+        np.testing.assert_allclose(got[:3, 3], want[:3, 3], atol=2e-3)
+        assert rotation_angle(got[:3, :3].T @ want[:3, :3]) < math.radians(0.5)
         m = await sample_where(target, lambda m: m["w_available"])
         assert m["target"]["spot"]["point_w"] is not None
         r = await op.request({"type": "clear_target"})
@@ -221,6 +224,10 @@ async def test_named_and_mri_targets_with_overlay_and_robot_frames(sim: Daemon) 
 
 def matrix_of_pose(p: dict[str, Any]) -> np.ndarray:
     return tf.from_pos_quat(p["position"], p["orientation"])
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    return math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0)))
 
 
 def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:

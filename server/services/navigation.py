@@ -7,13 +7,17 @@ The thin asyncio shell around ``server/navigation`` (pure). Protocol 1.7 (``prot
   built-in is loaded, prepared and its Embree BVH built before the daemon serves (once per
   process: the result is cached), because building the BVH holds the GIL for 0.3-1 s. A user's
   mesh is loaded and prepared in the worker pool while the daemon serves, with its progress in
-  ``status``; only its BVH is built on the loop afterwards (one pause, logged with its length). A
+  ``status``; only its BVH is built afterwards, in a thread (the loop still pauses while Embree
+  holds the GIL: about 0.3 s at most for 340k triangles, measured). A
   file that cannot be used leaves the service in ``fault`` with the loader's message, which names
   the file; the daemon keeps serving.
 - **Simulated mode**: the simulated world lays the same anatomy on the table, and, until a
   patient registration replaces it, the service seeds ``O_head <- MRI`` from the world's truth as
   a static edge with source ``simulated_truth`` (said in ``status`` and on the ``target``
   topic). A daemon with real devices never does.
+- **Work off the loop**: every change of the target (select, nudge, set, clear) and the pose
+  computed for it run in one worker thread, in order (closest-point searches cost about 1 ms
+  each on the head); joystick motion is applied every ``NUDGE_PERIOD_S``.
 - **Targeting**, ``rate_hz`` times a second: the probe ray (tip and axis in ``O_clicker``: the
   frame graph's ``O_clicker <- clicker_tip`` edge when a pivot calibration set it, else the
   configured default, z forward) is mapped into ``MRI`` through the frame graph and cast against
@@ -37,6 +41,7 @@ loading).
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import functools
 import hashlib
@@ -79,8 +84,6 @@ from server.navigation.mesh import Mesh
 from server.navigation.prepare import PreparedMesh, prepare_file, prepare_mesh
 from server.navigation.raycast import NoHit, RayCaster, RayHit
 from server.navigation.targeting import (
-    NoCurrentHit,
-    NoTarget,
     Target,
     Targeting,
     joystick_velocity,
@@ -104,6 +107,8 @@ BULK_QUEUED = 2  # mesh chunks waiting per session at most (the producer waits f
 NUDGE_DT_MAX_S = 0.1  # a nudge stands for at most this long (the clicker sends at 50 Hz)
 NUDGE_DT_FIRST_S = 0.02
 KEEPALIVE_S = 1.0  # the target topic goes out at least this often with nothing new
+NUDGE_PERIOD_S = 0.05  # joystick motion is applied to the target at most this often
+PREVIEW_PERIOD_S = 0.05  # instrument_preview at most this often (and on every new pose)
 
 
 def _vec(values: list[float], what: str, unit: bool = False) -> list[float]:
@@ -277,6 +282,14 @@ class NavigationService(Service):
         self._seen: tuple[float, float] | None = None  # stamps behind the last cast
         self._hover_reason = "no ray cast yet"
         self._last_nudge: float | None = None
+        self._nudge_step = np.zeros(3)  # tangent displacement not yet applied, metres
+        self._nudge_job: asyncio.Future[Any] | None = None
+        self._last_nudge_job = -math.inf
+        self._last_preview = -math.inf
+        self._pose_changed = True
+        # every change of the target and its pose runs here, one at a time and in order, so the
+        # event loop never waits on a closest-point search (about 1 ms each on the head)
+        self._work = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="navigation")
         self._last_publish = -math.inf
         self._dirty = True
         self._blobs: dict[str, Blob] = {}
@@ -337,6 +350,7 @@ class NavigationService(Service):
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
         self._loop_task = None
+        self._work.shutdown(wait=True, cancel_futures=True)
         if self._ctx is not None:
             self._ctx.frames.remove("MRI", INSTRUMENT_FRAME)
 
@@ -373,7 +387,7 @@ class NavigationService(Service):
         self.targeting = Targeting(scene.caster, scene.snap)
         self._seen = None
         self._state, self._detail = "ready", ""
-        self._set_pose()
+        self._apply_pose(None, "no target", None)
 
     async def _load_user(self, path: str) -> None:
         ctx = self._ctx
@@ -396,11 +410,14 @@ class NavigationService(Service):
             self._state, self._detail = "fault", f"loading {path} failed: {type(e).__name__}: {e}"
             ctx.log.error("navigation: %s", self._detail)
             return
+        # The Embree build holds the GIL for most of its 0.5-1.5 s: in a thread the loop still
+        # gets the GIL between its parts (measured: longest pause about 0.3 s for 340k faces).
+        self._detail = f"loading {path}: building the ray-casting BVH"
         t0 = time.perf_counter()
-        caster = RayCaster(prepared)  # holds the GIL: one pause, measured
+        caster = await asyncio.to_thread(RayCaster, prepared)
         self.bvh_pause_s = time.perf_counter() - t0
         ctx.log.info(
-            "navigation: %s ready (%d triangles); the BVH build paused the loop %.0f ms",
+            "navigation: %s ready (%d triangles); BVH built in %.0f ms",
             path,
             len(prepared.mesh.faces),
             self.bvh_pause_s * 1e3,
@@ -499,6 +516,7 @@ class NavigationService(Service):
             return
         self._cast()
         now = ctx.clock()
+        self._nudge_now(now)
         if self._dirty or now - self._last_publish >= KEEPALIVE_S:
             self._dirty = False
             self._last_publish = now
@@ -524,7 +542,10 @@ class NavigationService(Service):
                 registration=self._registration_source(),
             ),
         )
-        ctx.publish("instrument_preview", self._preview(now))
+        if self._pose_changed or now - self._last_preview >= PREVIEW_PERIOD_S:
+            self._pose_changed = False
+            self._last_preview = now
+            ctx.publish("instrument_preview", self._preview(now))
 
     def _spot(
         self, p: np.ndarray, n: np.ndarray, triangle: int, T_W_MRI: np.ndarray | None
@@ -558,21 +579,16 @@ class NavigationService(Service):
         )
 
     # -- the instrument --------------------------------------------------------------------------
-    def _set_pose(self) -> None:
-        """The instrument pose for the current target, and the ``MRI <- instrument_target`` edge."""
-        ctx = self._ctx
-        assert ctx is not None
-        self._dirty = True
-        t = self.targeting.target if self.targeting is not None else None
-        self.pose = None
+    def _compute_pose(
+        self, t: Target | None
+    ) -> tuple[CoilPose | DrillPose | None, str, np.ndarray | None]:
+        """The instrument pose for target ``t`` (worker thread): pose, or why not, and its TCP."""
         if t is None or self.scene is None:
-            self.pose_reason = "no target"
-            ctx.frames.remove("MRI", INSTRUMENT_FRAME)
-            return
+            return None, "no target", None
         cfg = self.config
         try:
             if isinstance(self.instrument, Figure8Coil):
-                self.pose = tms_coil_pose(
+                coil = tms_coil_pose(
                     self.scene.prepared,
                     t.point,
                     handle_angle=math.radians(cfg.handle_angle_deg),
@@ -580,18 +596,52 @@ class NavigationService(Service):
                     coil=self.instrument,
                     hair=cfg.hair_m,
                 )
-                T = self.pose.T_mri_coil
-            else:
-                self.pose = femoroplasty_pose(
-                    self.scene.prepared, t.point, standoff=cfg.drill_standoff_m
-                )
-                T = self.pose.T_mri_tool
+                return coil, "", coil.T_mri_coil
+            drill = femoroplasty_pose(self.scene.prepared, t.point, standoff=cfg.drill_standoff_m)
+            return drill, "", drill.T_mri_tool
         except NavigationError as e:
-            self.pose_reason = f"no instrument pose for this target: {e}"
+            return None, f"no instrument pose for this target: {e}", None
+
+    def _apply_pose(
+        self, pose: CoilPose | DrillPose | None, reason: str, T: np.ndarray | None
+    ) -> None:
+        """On the loop: the new pose and the ``MRI <- instrument_target`` edge."""
+        ctx = self._ctx
+        assert ctx is not None
+        self.pose, self.pose_reason = pose, reason
+        self._dirty = self._pose_changed = True
+        if T is None:
             ctx.frames.remove("MRI", INSTRUMENT_FRAME)
-            return
-        self.pose_reason = ""
-        ctx.frames.set("MRI", INSTRUMENT_FRAME, T, source=SOURCE, static=True)
+        else:
+            ctx.frames.set("MRI", INSTRUMENT_FRAME, T, source=SOURCE, static=True)
+
+    def _change(self, change: Any) -> asyncio.Future[Any]:
+        """Run ``change()`` (a Targeting method) in the worker, then the pose for the target it
+        leaves; the pose is applied on the loop. Resolves to what ``change`` returned."""
+        tg = self.targeting
+        assert tg is not None
+
+        def job() -> tuple[Any, tuple[CoilPose | DrillPose | None, str, np.ndarray | None]]:
+            out = change()
+            return out, self._compute_pose(tg.target)
+
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[Any] = loop.create_future()
+
+        def finished(f: concurrent.futures.Future[Any]) -> None:
+            if done.cancelled():
+                return
+            exc = f.exception()
+            if exc is not None:
+                done.set_exception(exc)
+                return
+            out, pose = f.result()
+            self._apply_pose(*pose)
+            done.set_result(out)
+
+        fut = self._work.submit(job)
+        fut.add_done_callback(lambda f: loop.call_soon_threadsafe(finished, f))
+        return done
 
     def _preview(self, now: float) -> InstrumentPreviewMessage:
         ctx = self._ctx
@@ -630,16 +680,20 @@ class NavigationService(Service):
         if tg is None:
             return
         self._cast(force=True)  # the ray now, not at the last tick
-        try:
-            tg.select()
-        except NoCurrentHit as e:
+        if not isinstance(tg.hit, RayHit):
             self.counters["select_misses"] += 1
             assert self._ctx is not None
-            self._ctx.log.info("navigation: clicker press ignored: %s", e)
+            self._ctx.log.info("navigation: clicker press ignored: %s", self._hover_reason)
             return
         self.counters["selects"] += 1
         self._last_nudge = None
-        self._set_pose()
+        self._nudge_step[:] = 0.0
+        self._change(tg.select).add_done_callback(self._log_failure)
+
+    def _log_failure(self, f: asyncio.Future[Any]) -> None:
+        if not f.cancelled() and f.exception() is not None:
+            assert self._ctx is not None
+            self._ctx.log.info("navigation: target unchanged: %s", f.exception())
 
     def _view_up(self, normal: np.ndarray) -> np.ndarray:
         """Screen up for the joystick, in MRI: the headset's up when the overlay chain exists."""
@@ -666,13 +720,26 @@ class NavigationService(Service):
         n = tg.target.normal
         try:
             v = joystick_velocity(n, self._view_up(n), vx, vy, 1.0)
-            tg.nudge(v, dt)
-        except (NoTarget, NavigationError) as e:
+        except NavigationError as e:
             assert self._ctx is not None
             self._ctx.log.info("navigation: nudge ignored: %s", e)
             return
         self.counters["nudges"] += 1
-        self._set_pose()
+        self._nudge_step += v * dt  # applied by the tick, NUDGE_PERIOD_S at a time
+
+    def _nudge_now(self, now: float) -> None:
+        """Move the target by the joystick's displacement so far (one job at a time)."""
+        tg = self.targeting
+        busy = self._nudge_job is not None and not self._nudge_job.done()
+        if tg is None or busy or now - self._last_nudge_job < NUDGE_PERIOD_S:
+            return
+        if not np.any(self._nudge_step):
+            return
+        step, self._nudge_step = self._nudge_step, np.zeros(3)
+        self._last_nudge_job = now
+        job = self._change(lambda: tg.nudge(step, 1.0) if tg.target is not None else None)
+        job.add_done_callback(self._log_failure)
+        self._nudge_job = job
 
     # -- requests ----------------------------------------------------------------------------------
     def _require_minor(self, req: Request[Any]) -> None:
@@ -698,28 +765,31 @@ class NavigationService(Service):
             reply_to=req.id, target=self._target_info(None if T_W_MRI is None else T_W_MRI.T)
         )
 
-    def _on_set_target(self, req: Request[SetTarget]) -> TargetState:
+    async def _on_set_target(self, req: Request[SetTarget]) -> TargetState:
         self._require_minor(req)
         tg = self._require_targeting()
         assert self.scene is not None
         msg = req.msg
         if (msg.name is None) == (msg.mri is None):
             raise ProtocolError(ErrorCode.invalid_message, "give exactly one of 'name' and 'mri'")
-        target: Target
+        change: Any
+        if msg.mri is not None:
+            point = np.array(msg.mri)
+            change = functools.partial(tg.set_mri, point)
+        elif msg.name is not None and msg.name in NAMED_TARGETS:
+            if not self.scene.template:
+                raise ProtocolError(
+                    ErrorCode.invalid_message,
+                    f"{msg.name!r} is a template (MNI) coordinate; the anatomy "
+                    f"{self.scene.source} is not the template head",
+                )
+            change = functools.partial(tg.select_named, msg.name)
+        else:
+            assert msg.name is not None
+            change = functools.partial(tg.select_landmark, msg.name)
+        self._nudge_step[:] = 0.0
         try:
-            if msg.mri is not None:
-                target = tg.set_mri(np.array(msg.mri))
-            elif msg.name is not None and msg.name in NAMED_TARGETS:
-                if not self.scene.template:
-                    raise ProtocolError(
-                        ErrorCode.invalid_message,
-                        f"{msg.name!r} is a template (MNI) coordinate; the anatomy "
-                        f"{self.scene.source} is not the template head",
-                    )
-                target = tg.select_named(msg.name)
-            else:
-                assert msg.name is not None
-                target = tg.select_landmark(msg.name)
+            await self._change(change)
         except NavigationError as e:
             known = list(NAMED_TARGETS) if self.scene.template else []
             known += list(self.scene.prepared.mesh.landmarks)
@@ -727,15 +797,13 @@ class NavigationService(Service):
                 ErrorCode.invalid_message, f"{e}; targets here: {', '.join(known) or 'none'}"
             ) from None
         self._last_nudge = None
-        assert target is tg.target
-        self._set_pose()
         return self._state_reply(req)
 
-    def _on_clear_target(self, req: Request[ClearTarget]) -> TargetState:
+    async def _on_clear_target(self, req: Request[ClearTarget]) -> TargetState:
         self._require_minor(req)
         tg = self._require_targeting()
-        tg.clear()
-        self._set_pose()
+        self._nudge_step[:] = 0.0
+        await self._change(tg.clear)
         return self._state_reply(req)
 
     # -- meshes ------------------------------------------------------------------------------------
