@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import math
+import sys
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
@@ -20,12 +21,14 @@ import numpy as np
 import pytest
 import trimesh
 
+from clients.unity_stub import unity
 from clients.unity_stub.client import StubClient, StubError, Subscription
 from clients.unity_stub.mesh import MeshDownload
 from server import transforms as tf
 from server.app import Daemon
 from server.config import load_config
 from server.navigation.closest_point import closest_point
+from server.navigation.instruments import Figure8Coil, coil_mesh
 from server.services.navigation import SIMULATED_TRUTH, NavigationService, builtin_scene
 from tests.conftest import DEVICES_OFF, RawPeer
 from tests.waiting import until
@@ -389,3 +392,42 @@ async def test_a_user_mesh_loads_in_a_worker_and_a_bad_one_is_a_clear_fault(
             assert e.value.code == "unavailable" and str(bad) in e.value.message
     finally:
         await d.stop()
+
+
+# -- the stub: its CLI and the Unity conversion ---------------------------------------------------
+
+
+async def test_the_stub_cli_sets_a_target_and_writes_a_mesh(sim: Daemon, tmp_path: Path) -> None:
+    out = tmp_path / "coil.obj"
+    base = [sys.executable, "-m", "clients.unity_stub.cli", "--port", str(sim.port)]
+    for args in (["target", "--name", "DLPFC_BA46"], ["mesh", "instrument", "--out", str(out)]):
+        proc = await asyncio.create_subprocess_exec(*base, *args, stdout=asyncio.subprocess.PIPE)
+        stdout, _ = await asyncio.wait_for(proc.communicate(), 30.0)
+        assert proc.returncode == 0, stdout
+    tg = nav(sim).targeting
+    assert tg is not None and tg.target is not None and tg.target.name == "DLPFC_BA46"
+    assert b"SHA-256 ok" in stdout
+    loaded = trimesh.load(out, force="mesh", process=False)
+    coil = nav(sim).instrument
+    assert isinstance(coil, Figure8Coil)
+    assert len(loaded.faces) == len(coil_mesh(coil).faces)
+    assert loaded.is_winding_consistent and loaded.volume > 0  # counter-clockwise from outside
+
+
+def test_unity_conversion_flips_z_and_the_winding_so_faces_stay_outward() -> None:
+    box = trimesh.creation.box(extents=(0.1, 0.2, 0.3))
+    box.apply_translation((0.05, -0.02, 0.4))
+    v, n, tris = unity.wire_to_unity_mesh(
+        [tuple(p) for p in box.vertices.tolist()],
+        [tuple(p) for p in box.vertex_normals.tolist()],
+        [tuple(f) for f in box.faces.tolist()],
+    )
+    V, N = np.array(v), np.array(n)
+    T = np.array(tris).reshape(-1, 3)
+    np.testing.assert_array_equal(V[:, 2], -box.vertices[:, 2])
+    # Unity's front faces are clockwise in its left-handed frame: cross(b - a, c - a) points out,
+    # the way its RecalculateNormals computes them
+    face_n = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
+    centre = V.mean(axis=0)
+    assert np.all(np.einsum("ij,ij->i", face_n, V[T].mean(axis=1) - centre) > 0)
+    assert np.all(np.einsum("ij,ij->i", face_n, N[T[:, 0]]) > 0)

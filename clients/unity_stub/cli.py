@@ -7,6 +7,11 @@ rams-stub lease [--force]              take the control lease and hold it until 
 rams-stub move-to --named park         take the lease, preview, ask, confirm, follow to the end
 rams-stub console                      one session, commands typed by hand (lease, move-to,
                                        confirm, stop, status, quit)
+rams-stub target --name M1_hand_left   set the target (or --mri X Y Z, --clear); --watch
+                                       then prints the target topic
+rams-stub mesh head --out head.obj     download a mesh (bulk lane), check it, write OBJ/NPZ
+rams-stub sim-clicker --aim X Y Z --script press:0.15
+                                       simulated mode: point the clicker, play gestures
 """
 
 from __future__ import annotations
@@ -64,6 +69,19 @@ def build_parser() -> argparse.ArgumentParser:
     mv.add_argument("--yes", action="store_true", help="confirm without asking")
     mv.add_argument("--force-lease", action="store_true")
     sub.add_parser("console", help="an interactive operator session")
+    tg = sub.add_parser("target", help="set or clear the navigation target")
+    g = tg.add_mutually_exclusive_group(required=True)
+    g.add_argument("--name", help="a named target (MNI) or a landmark, e.g. greater_trochanter")
+    g.add_argument("--mri", nargs=3, type=float, metavar="M", help="MRI coordinates, metres")
+    g.add_argument("--clear", action="store_true")
+    tg.add_argument("--watch", action="store_true", help="then print target samples")
+    me = sub.add_parser("mesh", help="download a mesh: head, cortex, femur, anatomy, instrument")
+    me.add_argument("mesh")
+    me.add_argument("--out", default=None, help=".obj (Unity-ready on import) or .npz")
+    sc = sub.add_parser("sim-clicker", help="simulated mode: point the clicker, play gestures")
+    sc.add_argument("--aim", nargs=3, type=float, metavar="M", help="MRI point, metres")
+    sc.add_argument("--standoff", type=float, default=0.05, help="tip to the point, metres")
+    sc.add_argument("--script", default="", help="e.g. press:0.15,idle:0.3,stick:0.5:0.8:0")
     return p
 
 
@@ -356,6 +374,68 @@ async def cmd_console(args: argparse.Namespace) -> int:
         await c.close()
 
 
+async def cmd_target(args: argparse.Namespace) -> int:
+    async with _client(args, "operator") as c:
+        if args.clear:
+            reply = await c.request({"type": "clear_target"})
+        elif args.name:
+            reply = await c.request({"type": "set_target", "name": args.name})
+        else:
+            reply = await c.request({"type": "set_target", "mri": list(args.mri)})
+        print(json.dumps(reply.get("target")), flush=True)
+        if args.watch:
+            sub = await c.subscribe("target")
+            async for msg in sub:
+                print(json.dumps(msg), flush=True)
+    return 0
+
+
+async def cmd_mesh(args: argparse.Namespace) -> int:
+    from clients.unity_stub.mesh import MeshDownload
+
+    async with _client(args, "viewer") as c:
+        t0 = time.monotonic()
+        mesh = await MeshDownload(c).get(args.mesh)
+        took = time.monotonic() - t0
+    info = mesh.info
+    print(
+        f"{info['mesh']} ({info['source']}): {info['vertex_count']} vertices, "
+        f"{info['face_count']} faces in frame {info['frame']} ({info['units']}), "
+        f"{info['total_bytes']} bytes in {info['chunks']} chunks, {took:.2f} s, SHA-256 ok"
+    )
+    if args.out:
+        _write_mesh(args.out, mesh)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _write_mesh(path: str, mesh: Any) -> None:
+    if path.endswith(".npz"):
+        import numpy as np
+
+        np.savez_compressed(path, vertices=mesh.vertices, normals=mesh.normals, faces=mesh.faces)
+        return
+    with open(path, "w") as f:  # OBJ: 1-based indices, right-handed, counter-clockwise
+        f.write(f"# ramsd mesh {mesh.info['mesh']}, frame {mesh.info['frame']}, metres\n")
+        f.writelines(f"v {x:.7g} {y:.7g} {z:.7g}\n" for x, y, z in mesh.vertices.tolist())
+        f.writelines(f"vn {x:.6g} {y:.6g} {z:.6g}\n" for x, y, z in mesh.normals.tolist())
+        f.writelines(
+            f"f {a + 1}//{a + 1} {b + 1}//{b + 1} {c + 1}//{c + 1}\n"
+            for a, b, c in mesh.faces.tolist()
+        )
+
+
+async def cmd_sim_clicker(args: argparse.Namespace) -> int:
+    async with _client(args, "operator") as c:
+        msg: dict[str, Any] = {"type": "sim_clicker", "standoff_m": args.standoff}
+        if args.aim:
+            msg["aim"] = list(args.aim)
+        if args.script:
+            msg["script"] = args.script
+        print(json.dumps(await c.request(msg)), flush=True)
+    return 0
+
+
 COMMANDS = {
     "status": cmd_status,
     "watch": cmd_watch,
@@ -363,6 +443,9 @@ COMMANDS = {
     "lease": cmd_lease,
     "move-to": cmd_move_to,
     "console": cmd_console,
+    "target": cmd_target,
+    "mesh": cmd_mesh,
+    "sim-clicker": cmd_sim_clicker,
 }
 
 

@@ -74,3 +74,19 @@ def quat_axis_angle(axis: Vec3, angle: float) -> Quat:
     n = math.sqrt(sum(a * a for a in axis))
     s = math.sin(angle / 2) / n
     return (axis[0] * s, axis[1] * s, axis[2] * s, math.cos(angle / 2))
+
+
+def wire_to_unity_mesh(
+    vertices: list[Vec3], normals: list[Vec3], faces: list[tuple[int, int, int]]
+) -> tuple[list[Vec3], list[Vec3], list[int]]:
+    """A ``get_mesh`` mesh (right-handed, counter-clockwise from outside) for Unity's ``Mesh``:
+    positions and normals with Z flipped, and each triangle's winding reversed, since Unity
+    draws clockwise triangles as front faces. Returns ``vertices``, ``normals``, ``triangles``
+    (flat, three indices per face), as ``Mesh.vertices``, ``.normals``, ``.triangles`` take them.
+    """
+    v = [wire_to_unity_position(p) for p in vertices]
+    n = [wire_to_unity_position(p) for p in normals]
+    tris: list[int] = []
+    for a, b, c in faces:
+        tris.extend((a, c, b))
+    return v, n, tris
