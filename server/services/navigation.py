@@ -303,7 +303,7 @@ class NavigationService(Service):
             "meshes_sent": 0,
             "chunks_sent": 0,
         }
-        self.bvh_pause_s = 0.0
+        self.bvh_build_s = 0.0
 
     def __repr__(self) -> str:
         return f"<NavigationService {self.procedure} {self._state} {self.targeting!r}>"
@@ -411,16 +411,21 @@ class NavigationService(Service):
             ctx.log.error("navigation: %s", self._detail)
             return
         # The Embree build holds the GIL for most of its 0.5-1.5 s: in a thread the loop still
-        # gets the GIL between its parts (measured: longest pause about 0.3 s for 340k faces).
+        # gets the GIL between its parts (measured: longest loop pause 0.3-0.6 s, 340k faces).
         self._detail = f"loading {path}: building the ray-casting BVH"
         t0 = time.perf_counter()
-        caster = await asyncio.to_thread(RayCaster, prepared)
-        self.bvh_pause_s = time.perf_counter() - t0
+        try:
+            caster = await asyncio.to_thread(RayCaster, prepared)
+        except Exception as e:
+            self._state, self._detail = "fault", f"{path}: no BVH: {type(e).__name__}: {e}"
+            ctx.log.error("navigation: %s", self._detail)
+            return
+        self.bvh_build_s = time.perf_counter() - t0
         ctx.log.info(
             "navigation: %s ready (%d triangles); BVH built in %.0f ms",
             path,
             len(prepared.mesh.faces),
-            self.bvh_pause_s * 1e3,
+            self.bvh_build_s * 1e3,
         )
         for w in prepared.mesh.warnings:
             ctx.log.warning("navigation: %s: %s", path, w)
@@ -475,9 +480,9 @@ class NavigationService(Service):
         if tg is None:
             return
         probe = self._probe()
-        if isinstance(probe, str):
+        if isinstance(probe, str):  # published when the reason changes (and once a second)
+            self._dirty |= probe != self._hover_reason or isinstance(tg.hit, RayHit)
             tg.hit, self._seen, self._hover_reason = NoHit(probe), None, probe
-            self._dirty = True
             return
         origin, direction, stamps = probe
         if not force and stamps == self._seen:
