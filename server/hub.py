@@ -4,6 +4,14 @@
 client gets the newest pose and never a backlog. ``reliable`` messages (replies, alerts, events)
 queue up to a bound; a client that stays over the bound for ``slow_timeout`` seconds is
 disconnected by its session. Every sample is encoded once per encoding, not once per client.
+
+The ``bulk`` lane (mesh chunks) is the lowest priority: a bulk frame leaves only when no latest
+or reliable frame is waiting and the bytes in flight (the transport's buffer, plus the kernel's
+unsent send queue when the session can read it) are below ``BULK_IN_FLIGHT_BYTES`` and the
+high-water mark, one frame per write. So a pose sample waits behind at most that much bulk data
+plus one frame, however slow the link (a WLAN link's queue builds in the kernel's send buffer).
+Its producer keeps the lane short (``bulk_len``, ``wait_bulk_room``): bulk frames are never
+dropped.
 """
 
 from __future__ import annotations
@@ -18,6 +26,11 @@ from protocol.codec import encode
 from protocol.framing import frame
 from protocol.messages import Encoding
 from protocol.topics import TOPICS, Topic, TopicSample
+
+BULK_POLL_S = 0.001
+"""With bulk frames waiting and too many bytes in flight, look again this often."""
+BULK_IN_FLIGHT_BYTES = 16384
+"""Bulk frames wait while this much is buffered for the client (user space + kernel)."""
 
 
 class Outbox:
@@ -34,14 +47,21 @@ class Outbox:
         clock: Callable[[], float] = time.monotonic,
         transport: asyncio.WriteTransport | None = None,
         high_water: int = 0,
+        unsent: Callable[[], int] | None = None,
     ) -> None:
+        """``unsent``: bytes the kernel still holds for the client (Linux ``SIOCOUTQ``)."""
         self.limit = limit
+        self._unsent = unsent
         self._transport = transport
         self._high_water = high_water
         self.hard_limit = 4 * limit
         self._clock = clock
         self._latest: dict[str, bytes] = {}
         self._reliable: deque[bytes] = deque()
+        self._bulk: deque[bytes] = deque()
+        self._bulk_room = asyncio.Event()
+        self._bulk_room.set()
+        self.bulk_sent = 0  # bulk frames handed to the transport
         self._event = asyncio.Event()
         self.over_since: float | None = None
         self.overwritten = 0  # latest samples replaced before they were sent
@@ -107,6 +127,45 @@ class Outbox:
         self._event.set()
         return len(self._reliable) <= self.hard_limit
 
+    def put_bulk(self, data: bytes) -> None:
+        """Queue a bulk frame: it goes when nothing else waits and the transport has room."""
+        if self.closed:
+            return
+        self._bulk.append(data)
+        self._bulk_room.clear()
+        self._event.set()
+
+    @property
+    def bulk_len(self) -> int:
+        return len(self._bulk)
+
+    async def wait_bulk_room(self, below: int) -> None:
+        """Return once fewer than ``below`` bulk frames wait (or the outbox is closed)."""
+        while not self.closed and len(self._bulk) >= below:
+            self._bulk_room.clear()
+            await self._bulk_room.wait()
+
+    def in_flight(self) -> int:
+        """Bytes handed over for this client and not yet sent (transport buffer + kernel)."""
+        t = self._transport
+        if t is None:
+            return 0
+        return t.get_write_buffer_size() + (self._unsent() if self._unsent is not None else 0)
+
+    def _transport_has_room(self) -> bool:
+        t = self._transport
+        if t is None:
+            return True
+        return self.in_flight() < min(
+            BULK_IN_FLIGHT_BYTES, self._high_water or BULK_IN_FLIGHT_BYTES
+        )
+
+    def _pop_bulk(self) -> list[bytes]:
+        data = self._bulk.popleft()
+        self.bulk_sent += 1
+        self._bulk_room.set()
+        return [data]
+
     def over_for(self) -> float:
         """Seconds the reliable queue has been above its bound (0 if not)."""
         return 0.0 if self.over_since is None else self._clock() - self.over_since
@@ -131,16 +190,25 @@ class Outbox:
         return out
 
     async def get(self, budget: int = 65536) -> list[bytes]:
+        """The next frames to write: latest and reliable first; else one bulk frame, once the
+        transport's buffer is below its high-water mark."""
         while True:
             if self.closed:
                 return []
             if self._latest or self._reliable:
                 return self.pop_batch(budget)
-            self._event.clear()
-            await self._event.wait()
+            if self._bulk and self._transport_has_room():
+                return self._pop_bulk()
+            if self._bulk:  # too much in flight: look again soon (no event says it drained)
+                await asyncio.sleep(BULK_POLL_S)
+            else:
+                self._event.clear()
+                await self._event.wait()
 
     def close(self) -> None:
         self.closed = True
+        self._bulk.clear()
+        self._bulk_room.set()
         self._event.set()
 
 

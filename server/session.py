@@ -74,6 +74,7 @@ class ClientSession:
             daemon.clock,
             transport=writer.transport,
             high_water=cfg.write_buffer_bytes,
+            unsent=_kernel_unsent(writer),
         )
         self.client = "?"
         self.role = Role.viewer
@@ -388,6 +389,10 @@ class ClientSession:
         if not self.outbox.put_reliable(codec.encode_frame(msg, self.encoding)):
             self._abort("slow_consumer: reliable queue overflow")
 
+    def send_bulk(self, msg: BaseModel) -> None:
+        """Queue a bulk frame (a mesh chunk): sent only when nothing else waits (``Outbox``)."""
+        self.outbox.put_bulk(codec.encode_frame(msg, self.encoding))
+
     # -- dispatch ------------------------------------------------------------------------------
     def _dispatch(self, msg: BaseModel) -> None:
         kind = str(getattr(msg, "type", ""))
@@ -562,6 +567,28 @@ class ClientSession:
             self.daemon.hub.send_to(sub, msg)
             next_t += period
             await asyncio.sleep(max(0.0, next_t - loop.time()))
+
+
+def _kernel_unsent(writer: asyncio.StreamWriter) -> Callable[[], int] | None:
+    """Bytes in the socket's kernel send queue (Linux ``SIOCOUTQ``), for the bulk lane."""
+    import fcntl
+    import struct
+    import termios
+
+    sock = writer.get_extra_info("socket")
+    request = getattr(termios, "TIOCOUTQ", None)  # SIOCOUTQ on a socket
+    if sock is None or request is None:
+        return None
+    fd = sock.fileno()
+    buf = bytes(4)
+
+    def unsent() -> int:
+        try:
+            return int(struct.unpack("i", fcntl.ioctl(fd, request, buf))[0])
+        except OSError:
+            return 0
+
+    return unsent
 
 
 def _request_id(payload: bytes, encoding: Encoding) -> int | None:

@@ -8,9 +8,15 @@ from __future__ import annotations
 from server.services.base import Service
 from server.services.execution import ExecutionService
 from server.services.hmd import HmdService
+from server.services.navigation import NavigationService
 from server.services.slicer import SlicerService
 
-SERVICES: tuple[type[Service], ...] = (HmdService, ExecutionService, SlicerService)
+SERVICES: tuple[type[Service], ...] = (
+    HmdService,
+    ExecutionService,
+    NavigationService,
+    SlicerService,
+)
 
 
 def service_classes() -> dict[str, type[Service]]:
