@@ -36,6 +36,7 @@ class HmdService(Service):
         self.received = 0
         self.mapped = 0  # samples stamped by the client's clock (mapped), not by arrival
         self._last: float | None = None
+        self.latest: HmdPose | None = None  # the last sample (head and hands in W), at ``_last``
 
     async def start(self, ctx: ServiceContext) -> None:
         self._ctx = ctx
@@ -78,6 +79,14 @@ class HmdService(Service):
             ctx.world.set_head_pose(T_W_H, now)
         self.received += 1
         self._last = now
+        self.latest = msg
+
+    def latest_fresh(self) -> HmdPose | None:
+        """The last sample, unless it is older than ``stale_after_s`` (or there is none)."""
+        ctx = self._ctx
+        if ctx is None or self._last is None or ctx.clock() - self._last > self.config.stale_after_s:
+            return None
+        return self.latest
 
     def status(self) -> ServiceStatus:
         ctx = self._ctx
