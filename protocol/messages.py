@@ -22,12 +22,20 @@ from protocol.execution import (
     StopAck,
     StopMotion,
 )
+from protocol.planning import (
+    CancelPlan,
+    EditWaypoint,
+    PlanCancelled,
+    PlanRequest,
+    TrajectoryPreview,
+)
 from protocol.topics import (
     ClickerMessage,
     ExecutionMessage,
     FrameSample,
     FramesMessage,
     HmdMessage,
+    PlanningMessage,
     RobotStateMessage,
     SimMessage,
     StatusMessage,
@@ -227,6 +235,9 @@ ClientMessage = Annotated[
     | MoveToJoints
     | ConfirmExecute
     | StopMotion
+    | PlanRequest
+    | EditWaypoint
+    | CancelPlan
     | Bye,
     Field(discriminator="type"),
 ]
@@ -243,6 +254,8 @@ ServerMessage = Annotated[
     | PlanPreview
     | ExecutionStarted
     | StopAck
+    | TrajectoryPreview
+    | PlanCancelled
     | Bye
     | StatusMessage
     | FramesMessage
@@ -251,7 +264,8 @@ ServerMessage = Annotated[
     | TrackingMessage
     | RobotStateMessage
     | ClickerMessage
-    | ExecutionMessage,
+    | ExecutionMessage
+    | PlanningMessage,
     Field(discriminator="type"),
 ]
 

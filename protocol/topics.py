@@ -195,6 +195,24 @@ class ExecutionMessage(TopicSample):
     session_id: str | None = Field(default=None, description="the session that caused it")
 
 
+# -- planning (1.8): placement planning jobs ------------------------------------------------------
+PlanningState = Literal["planning", "previewed", "failed", "cancelled"]
+
+
+class PlanningMessage(TopicSample):
+    """A planning job (``plan_request`` or ``edit_waypoint``) started, ended or was cancelled."""
+
+    type: Literal["planning"] = "planning"
+    request: Literal["plan_request", "edit_waypoint"]
+    request_id: Int = Field(ge=0, description="the request's id in its client's session")
+    session_id: str
+    client: str
+    state: PlanningState
+    plan_id: str | None = Field(default=None, description="the preview's plan id once previewed")
+    code: str = Field(default="", description="why it failed or was cancelled (machine code)")
+    message: str = Field(default="", description="the same, as a sentence for the operator")
+
+
 @dataclass(frozen=True)
 class Topic:
     name: str
@@ -216,11 +234,12 @@ TOPICS: dict[str, Topic] = {
         Topic("robot_state", RobotStateMessage, "latest", 2, description="iiwa state"),
         Topic("clicker", ClickerMessage, "reliable", 3, description="clicker events"),
         Topic("execution", ExecutionMessage, "reliable", 5, description="plan states, progress"),
+        Topic("planning", PlanningMessage, "reliable", 8, description="planning jobs"),
     )
 }
 
 TopicName = Literal[
-    "status", "frames", "hmd", "sim", "tracking", "robot_state", "clicker", "execution"
+    "status", "frames", "hmd", "sim", "tracking", "robot_state", "clicker", "execution", "planning"
 ]
 
 __all__ = [
@@ -229,6 +248,7 @@ __all__ = [
     "ExecutionMessage",
     "FramesMessage",
     "HmdMessage",
+    "PlanningMessage",
     "RobotStateMessage",
     "SimMessage",
     "StatusMessage",

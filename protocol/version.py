@@ -18,6 +18,7 @@ FAMILIES: dict[int, str] = {
     3: "clicker (hand-held pointer events)",
     4: "clock (server time probes answered by the client: its clock offset)",
     5: "execution (move_to_joints, plan_preview, confirm_execute, stop_motion, execution topic)",
+    8: "planning (plan_request, trajectory_preview, edit_waypoint, cancel_plan, planning topic)",
 }
 MINOR = max(FAMILIES)
 VERSION = f"{MAJOR}.{MINOR}"

@@ -8,8 +8,9 @@ from __future__ import annotations
 from server.services.base import Service
 from server.services.execution import ExecutionService
 from server.services.hmd import HmdService
+from server.services.planning import PlanningService
 
-SERVICES: tuple[type[Service], ...] = (HmdService, ExecutionService)
+SERVICES: tuple[type[Service], ...] = (HmdService, ExecutionService, PlanningService)
 
 
 def service_classes() -> dict[str, type[Service]]:

@@ -84,7 +84,8 @@ class HmdService(Service):
     def latest_fresh(self) -> HmdPose | None:
         """The last sample, unless it is older than ``stale_after_s`` (or there is none)."""
         ctx = self._ctx
-        if ctx is None or self._last is None or ctx.clock() - self._last > self.config.stale_after_s:
+        last = self._last
+        if ctx is None or last is None or ctx.clock() - last > self.config.stale_after_s:
             return None
         return self.latest
 
