@@ -229,13 +229,14 @@ def _scene(ref: SceneFile) -> str:
     return _SLOT
 
 
-def warm_job(ref: SceneFile, hold_s: float) -> int:
-    """Import the planning stack and register the scene; take at least ``hold_s`` so that jobs
-    submitted together land on different workers."""
+def warm_job(ref: SceneFile | None, hold_s: float) -> int:
+    """Import the planning stack and register the scene (if there is one yet); take at least
+    ``hold_s`` so that jobs submitted together land on different workers."""
     t0 = time.monotonic()
     from server.planning import api
 
-    api.scene_for(_scene(ref))
+    if ref is not None:
+        api.scene_for(_scene(ref))
     time.sleep(max(0.0, hold_s - (time.monotonic() - t0)))
     return os.getpid()
 
@@ -585,12 +586,14 @@ class PlanningService(Service):
         assert ctx is not None
         try:
             pool = await self._pool()
-            scene = await self._current_scene()
+            ref: SceneFile | None = None
+            try:
+                ref = (await self._current_scene()).ref
+            except ProtocolError as e:  # e.g. no registration yet: import the stack only
+                ctx.log.info("planning: no scene to warm up yet (%s)", e.message)
             await asyncio.gather(
-                *(pool.run(warm_job, scene.ref, 0.3, timeout=120.0) for _ in range(pool.size))
+                *(pool.run(warm_job, ref, 0.3, timeout=120.0) for _ in range(pool.size))
             )
-        except ProtocolError as e:
-            ctx.log.info("planning: no scene to warm up yet (%s)", e.message)
         except Exception:
             ctx.log.exception("planning: warm-up failed; workers build the scene on first use")
 
@@ -656,16 +659,18 @@ class PlanningService(Service):
         proc = getattr(nav, "procedure", None) if nav is not None else None
         return "femoroplasty" if proc == "femoroplasty" else "tms"
 
-    def _T_base_mri(self) -> np.ndarray | None:
+    def _T_base_mri(self, own_anatomy: bool = True) -> np.ndarray | None:
+        """Where the anatomy is in robot_base; None: the built-in scenario's own pose (only for
+        the planner's own meshes: navigation's anatomy is in MRI and must be registered)."""
         ctx = self._ctx
         assert ctx is not None
         mode = self.config.anatomy_placement
-        if mode == "scenario":
+        if mode == "scenario" and own_anatomy:
             return None
         try:
             return np.asarray(ctx.frames.get("robot_base", "MRI").T)
         except FrameError as e:
-            if mode == "auto" and ctx.world is not None:
+            if mode == "auto" and ctx.world is not None and own_anatomy:
                 return None  # simulated: the built-in scenario's pose
             raise ProtocolError(
                 ErrorCode.unavailable,
@@ -708,7 +713,7 @@ class PlanningService(Service):
             instrument = getattr(nav, "instrument", None) if nav is not None else None
             if nav is not None and anatomy is None:
                 raise ProtocolError(ErrorCode.unavailable, "the navigation anatomy is loading")
-            T = self._T_base_mri()
+            T = self._T_base_mri(own_anatomy=anatomy is None)
             anatomy_id = id(anatomy) if anatomy is not None else 0
             s = self._scene
             if (
@@ -995,7 +1000,10 @@ class PlanningService(Service):
             return Reason("unknown_placement", f"plan {plan_id} is not known to the planner")
         self.counters.revalidations += 1
         scene = owned.scene
-        T_now = self._T_base_mri()
+        try:
+            T_now = self._T_base_mri(own_anatomy=scene.T_base_mri is None)
+        except ProtocolError as e:
+            return Reason("patient_unplaced", e.message)
         if not _same_pose(scene.T_base_mri, T_now, self.config.anatomy_tolerance_m):
             self.counters.revalidation_refusals += 1
             moved = _distance(scene.T_base_mri, T_now)
