@@ -11,7 +11,15 @@ Peer: the same pipeline with every collision query answered by python-fcl from P
 still places the shapes; one fcl call per pair, distance for padded pairs). ratio = peer median /
 our median. Budget: 100 % success and a median (wall clock) under 50 ms; the median process CPU
 time is printed too, for runs on a loaded machine. The anatomy model (triangle mesh vs
-its convex hull) is measured too. The last stdout line is one JSON object.
+its convex hull) is measured too.
+
+Event-loop lag: the whole suite planned again the way the daemon's planning service does it, from
+an asyncio loop (uvloop when installed) through ``server.workers.WorkerPool(size=2)`` with the
+service's own job (``server.services.planning.plan_job``: the scene registered once per worker
+from a file, the plan, the preview with link poses and clearances, the wire model), two problems
+at a time, while the loop samples the overshoot of ``asyncio.sleep(1 ms)`` (the measurement of
+``bench/loop_lag_bench.py``). Budget: lag p99 < 1 ms. For contrast, a few of the same jobs in a
+thread of the loop (OMPL's solve() holds the GIL). The last stdout line is one JSON object.
 
     python bench/planning_bench.py [--quick]
 """
@@ -19,16 +27,22 @@ its convex hull) is measured too. The last stdout line is one JSON object.
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import fcl
 import numpy as np
 import pinocchio as pin
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from loop_lag_bench import lag_while
 
 from server.planning import scenarios as S
 from server.planning.errors import PlanningError
@@ -39,6 +53,7 @@ from server.planning.scene_spec import OperatorShape, SceneSpec
 
 BUDGET_MEDIAN_MS = 50.0
 SUCCESS_WITHIN_S = 1.0
+BUDGET_LAG_P99_MS = 1.0
 
 
 class FclScene(CollisionScene):
@@ -179,6 +194,103 @@ def check_cost(model: str, n: int = 3000) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
+async def loop_lag(suite: list, n_thread: int) -> dict[str, Any]:
+    """Lag of the loop (ms) while the suite is planned through the worker pool by the planning
+    service's job, two at a time; then ``n_thread`` of them in a thread of the loop."""
+    import pickle
+    from concurrent.futures import ThreadPoolExecutor
+
+    from server.planning.placement import PlacementConfig
+    from server.services import planning as svc
+    from server.workers import WorkerPool
+
+    tmp = Path(tempfile.mkdtemp(prefix="planning-bench-"))
+    refs = {}
+    for kind, make in (("tms", S.tms_spec), ("femur", S.femur_spec)):
+        path = tmp / f"{kind}.pickle"
+        path.write_bytes(pickle.dumps(make(), protocol=5))
+        refs[kind] = svc.SceneFile(kind, str(path))
+    flags = svc.CancelFlags()
+    cfg = PlacementConfig()
+    ordered = sorted(suite, key=lambda p: p[0] != "tms")  # one scene switch per worker
+    out: dict[str, Any] = {"idle": await lag_while(None, 1.0)}
+    pool = WorkerPool(size=2)
+    await pool.start()
+    try:
+        first = ordered[0][0]
+        await asyncio.gather(*(pool.run(svc.warm_job, refs[first], 0.3) for _ in range(2)))
+        job_ms: list[float] = []
+        failed: list[str] = []
+
+        async def one(kind: str, name: str, T: np.ndarray, pos: str) -> None:
+            t0 = time.perf_counter()
+            try:
+                await pool.run(
+                    svc.plan_job,
+                    refs[kind],
+                    T,
+                    S.Q_HOME,
+                    S.operator_at(pos),
+                    cfg,
+                    flags.take(),
+                    0.1,
+                    12,
+                    "tms" if kind == "tms" else "femoroplasty",
+                )
+            except PlanningError as e:
+                failed.append(f"{kind} {name} {pos}: {e.code}")
+            job_ms.append((time.perf_counter() - t0) * 1e3)
+
+        async def all_in_pool() -> None:
+            sem = asyncio.Semaphore(2)
+
+            async def limited(p: tuple) -> None:
+                async with sem:
+                    await one(*p)
+
+            await asyncio.gather(*(limited(p) for p in ordered))
+
+        out["pool"] = await lag_while(all_in_pool, 0.0)
+        out["job_ms"] = np.asarray(job_ms)
+        out["failed"] = failed
+    finally:
+        await pool.close()
+    loop = asyncio.get_running_loop()
+    with ThreadPoolExecutor(1) as ex:
+
+        async def in_thread() -> None:
+            for kind, _, T, pos in ordered[:n_thread]:
+                await loop.run_in_executor(
+                    ex,
+                    svc.plan_job,
+                    refs[kind],
+                    T,
+                    S.Q_HOME,
+                    S.operator_at(pos),
+                    cfg,
+                    flags.take(),
+                    0.1,
+                    12,
+                    "tms" if kind == "tms" else "femoroplasty",
+                )
+
+        out["thread"] = await lag_while(in_thread, 0.0)
+    flags.close()
+    for f in tmp.iterdir():
+        f.unlink()
+    tmp.rmdir()
+    return out
+
+
+def run_loop_lag(suite: list, n_thread: int) -> dict[str, Any]:
+    try:
+        import uvloop
+
+        return uvloop.run(loop_lag(suite, n_thread))
+    except ImportError:
+        return asyncio.run(loop_lag(suite, n_thread))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a quarter of the targets (< 30 s)")
@@ -203,6 +315,8 @@ def main() -> int:
     peer = run(peer_suite, FclScene)
     ours_same = run(peer_suite, CollisionScene) if args.quick else ours
     cost = {m: check_cost(m, 1000 if args.quick else 3000) for m in ("mesh", "hull")}
+    lag = run_loop_lag(suite, 4 if args.quick else 12)
+    lag_p99 = {k: float(np.percentile(lag[k], 99)) for k in ("idle", "pool", "thread")}
 
     rows = [
         (f"coal GeometryModel ({S.TMS_ANATOMY_MODEL}/{S.FEMUR_ANATOMY_MODEL})", ours),
@@ -216,8 +330,28 @@ def main() -> int:
     print(f"state check: mesh {cost['mesh']:.1f} µs, hull {cost['hull']:.1f} µs (TMS scene)")
     for f in ours["fails"][:10]:
         print("  fail:", *f)
+    jm = lag["job_ms"]
+    print(
+        f"event-loop lag, sleep(1 ms) overshoot while {len(jm)} plans ran through the worker pool "
+        f"(service job, 2 at a time; job round trip median {np.median(jm):.1f} ms, "
+        f"{len(lag['failed'])} failed):"
+    )
+    print(f"  {'phase':<22} {'samples':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8}")
+    phases = (("idle", "idle loop"), ("pool", "worker pool"), ("thread", "thread (contrast)"))
+    for k, label in phases:
+        a = lag[k]
+        print(
+            f"  {label:<22} {len(a):>8} {np.percentile(a, 50):>8.3f} {lag_p99[k]:>8.3f} "
+            f"{a.max():>8.3f}"
+        )
+    for f in lag["failed"][:5]:
+        print("  fail (pool):", f)
     ratio = peer["median_ms"] / ours_same["median_ms"]
-    ok = ours["success"] == 1.0 and ours["median_ms"] < BUDGET_MEDIAN_MS
+    ok = (
+        ours["success"] == 1.0
+        and ours["median_ms"] < BUDGET_MEDIAN_MS
+        and lag_p99["pool"] < BUDGET_LAG_P99_MS
+    )
     print(
         json.dumps(
             {
@@ -235,7 +369,16 @@ def main() -> int:
                 "peer": "python-fcl",
                 "peer_success": peer["success"],
                 "peer_median_ms": round(peer["median_ms"], 2),
-                "budget": {"success": 1.0, "median_ms": BUDGET_MEDIAN_MS},
+                "loop_lag_p99_ms": round(lag_p99["pool"], 3),
+                "loop_lag_idle_p99_ms": round(lag_p99["idle"], 3),
+                "loop_lag_thread_p99_ms": round(lag_p99["thread"], 3),
+                "pool_jobs": len(lag["job_ms"]),
+                "pool_job_median_ms": round(float(np.median(lag["job_ms"])), 2),
+                "budget": {
+                    "success": 1.0,
+                    "median_ms": BUDGET_MEDIAN_MS,
+                    "loop_lag_p99_ms": BUDGET_LAG_P99_MS,
+                },
                 "ratio": round(ratio, 2),
             }
         )

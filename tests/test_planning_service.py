@@ -13,6 +13,8 @@ targets come from the scenario's own feasibility search.
 from __future__ import annotations
 
 import asyncio
+import re
+import sys
 import time
 from collections.abc import AsyncIterator
 from typing import Any
@@ -288,6 +290,46 @@ async def test_a_hand_moved_into_the_path_after_the_preview_refuses_the_confirm(
         # the hand leaves: the next samples carry none
         await op.send({"type": "hmd_pose", "stamp": time.time(), "head": head})
     assert (stats.revalidations, stats.revalidation_refusals) == (before[0] + 1, before[1] + 1)
+
+
+async def rams_stub(port: int, *args: str) -> tuple[int, str]:
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-m",
+        "clients.unity_stub.cli",
+        "--port",
+        str(port),
+        "--name",
+        "by-hand",
+        *args,
+        stdout=asyncio.subprocess.PIPE,
+        stderr=asyncio.subprocess.PIPE,
+    )
+    out, err = await asyncio.wait_for(proc.communicate(), 60.0)
+    assert proc.returncode is not None
+    return proc.returncode, out.decode() + err.decode()
+
+
+async def test_rams_stub_plan_and_edit_by_hand(
+    daemon: Daemon, targets: list[scenarios.Target]
+) -> None:
+    d = daemon
+    p, q = tf.to_pos_quat(targets[0].T_base_tcp)
+    code, text = await rams_stub(d.port, "plan", "--pose", *map(str, p + q), "--no-confirm")
+    assert code == 0, text
+    m = re.search(r"plan ([0-9a-f]{16}): tms placement", text)
+    assert m is not None, text
+    assert "editable waypoints" in text and "clearance to table" in text
+    plan_id = m.group(1)
+    wp = d.services["planning"]._owned[plan_id].plan.waypoints[1]  # type: ignore[attr-defined]
+    moved = [f"{v:.6f}" for v in wp + np.array([0.05, 0, 0, 0, 0, 0, 0])]
+    code, text = await rams_stub(
+        d.port, "edit", plan_id, "1", "--joints", *moved, "--rad", "--no-confirm"
+    )
+    assert code == 0, text
+    assert f"replaces {plan_id}" in text
+    code, text = await rams_stub(d.port, "plan", "--pose", "3", "0", "0.5", "0", "0", "0", "1")
+    assert code == 1 and "refused: refused: out_of_reach" in text, text
 
 
 async def test_plan_preview_confirm_places_the_coil_and_the_tracker_follows(

@@ -5,8 +5,12 @@ rams-stub watch TOPIC [--frame W:MRI]  print samples as JSON lines
 rams-stub hmd --scenario reach-in      stream a scripted operator at 60 Hz
 rams-stub lease [--force]              take the control lease and hold it until Ctrl-C
 rams-stub move-to --named park         take the lease, preview, ask, confirm, follow to the end
+rams-stub plan --pose X Y Z QX QY QZ QW [--frame F] | --navigation
+                                       plan the instrument placement (1.8), ask, confirm, follow
+rams-stub edit PLAN_ID K --joints Q1..Q7 | --pose X Y Z QX QY QZ QW
+                                       move waypoint K of a preview, ask, confirm, follow
 rams-stub console                      one session, commands typed by hand (lease, move-to,
-                                       confirm, stop, status, quit)
+                                       plan, edit, cancel, confirm, stop, status, quit)
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from clients.unity_stub import motion
+from clients.unity_stub import motion, planning
 from clients.unity_stub.client import StubClient, StubError
 from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS, scenario
 from clients.unity_stub.unity import Vec3, quat_conj, rotate
@@ -63,8 +67,33 @@ def build_parser() -> argparse.ArgumentParser:
     _move_args(mv)
     mv.add_argument("--yes", action="store_true", help="confirm without asking")
     mv.add_argument("--force-lease", action="store_true")
+    pl = sub.add_parser("plan", help="plan the instrument to a TCP pose or the navigation target")
+    g = pl.add_mutually_exclusive_group(required=True)
+    g.add_argument("--pose", nargs=7, type=float, metavar="V", help="x y z (m) qx qy qz qw")
+    g.add_argument("--navigation", action="store_true", help="the navigation service's target")
+    pl.add_argument("--frame", default="robot_base", help="the frame of --pose")
+    pl.add_argument("--speed", type=float, default=None, help="speed factor (0, 1]")
+    pl.add_argument("--yes", action="store_true", help="confirm without asking")
+    pl.add_argument("--no-confirm", action="store_true", help="print the preview only")
+    pl.add_argument("--force-lease", action="store_true")
+    ed = sub.add_parser("edit", help="move a waypoint of the latest placement preview")
+    ed.add_argument("plan_id")
+    ed.add_argument("index", type=int, help="waypoint index (1 .. last)")
+    g = ed.add_mutually_exclusive_group(required=True)
+    g.add_argument("--joints", nargs=7, type=float, metavar="Q", help="7 joint positions, degrees")
+    g.add_argument("--pose", nargs=7, type=float, metavar="V", help="x y z (m) qx qy qz qw")
+    ed.add_argument("--rad", action="store_true", help="--joints are in radians")
+    ed.add_argument("--frame", default="robot_base", help="the frame of --pose")
+    ed.add_argument("--yes", action="store_true", help="confirm without asking")
+    ed.add_argument("--no-confirm", action="store_true", help="print the preview only")
+    ed.add_argument("--force-lease", action="store_true")
     sub.add_parser("console", help="an interactive operator session")
     return p
+
+
+def pose_arg(values: Sequence[float], frame: str) -> dict[str, Any]:
+    """``x y z qx qy qz qw`` on the command line -> a wire pose."""
+    return {"position": list(values[:3]), "orientation": list(values[3:7]), "frame": frame}
 
 
 def _move_args(p: argparse.ArgumentParser) -> None:
@@ -247,6 +276,10 @@ async def _preview_confirm_follow(c: StubClient, args: argparse.Namespace, ask: 
         c, named=args.named, joints=_joints_of(args), speed_factor=args.speed
     )
     print(motion.describe_preview(preview))
+    return await _confirm_follow(c, preview, ask)
+
+
+async def _confirm_follow(c: StubClient, preview: dict[str, Any], ask: bool) -> int:
     if ask:
         answer = await asyncio.to_thread(input, "confirm this motion? [y/N] ")
         if answer.strip().lower() not in ("y", "yes"):
@@ -292,10 +325,58 @@ async def cmd_move_to(args: argparse.Namespace) -> int:
         await c.close()
 
 
+async def cmd_plan(args: argparse.Namespace) -> int:
+    c = _motion_client(args)
+    await c.connect()
+    try:
+        if not await _ensure_lease(c, args.force_lease):
+            return 1
+        if args.navigation:
+            preview = await planning.plan(c, target="navigation", speed_factor=args.speed)
+        else:
+            pose = pose_arg(args.pose, args.frame)
+            preview = await planning.plan(c, pose=pose, speed_factor=args.speed)
+        print(planning.describe_trajectory(preview))
+        if args.no_confirm:
+            return 0
+        return await _confirm_follow(c, preview, ask=not args.yes)
+    except StubError as e:
+        print(f"rams-stub: refused: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    finally:
+        await c.close()
+
+
+async def cmd_edit(args: argparse.Namespace) -> int:
+    c = _motion_client(args)
+    await c.connect()
+    try:
+        if not await _ensure_lease(c, args.force_lease):
+            return 1
+        preview = {"plan_id": args.plan_id}
+        if args.joints is not None:
+            new = await planning.edit(c, preview, args.index, joints=_joints_of(args))
+        else:
+            new = await planning.edit(c, preview, args.index, pose=pose_arg(args.pose, args.frame))
+        print(planning.describe_trajectory(new))
+        if args.no_confirm:
+            return 0
+        return await _confirm_follow(c, new, ask=not args.yes)
+    except StubError as e:
+        print(f"rams-stub: refused: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    finally:
+        await c.close()
+
+
 CONSOLE_HELP = """commands:
   lease [force]                      take the control lease
   release                            release it
   move-to park | move-to Q1 .. Q7    preview a move (a named pose, or 7 joints in degrees)
+  plan X Y Z QX QY QZ QW [FRAME]     plan the instrument to a TCP pose (default robot_base)
+  plan navigation                    plan to the navigation target
+  edit K Q1 .. Q7                    move waypoint K of the last placement to joints (degrees)
+  cancel                             cancel the planning job that is running
   confirm                            execute the last preview
   stop                               brake the robot to a stop
   status                             the daemon's status
@@ -330,6 +411,21 @@ async def cmd_console(args: argparse.Namespace) -> int:
                     q = [math.radians(float(v)) for v in rest]
                     preview = await motion.move_to(c, joints=q)
                     print(motion.describe_preview(preview))
+                elif cmd == "plan" and rest == ["navigation"]:
+                    preview = await planning.plan(c, target="navigation")
+                    print(planning.describe_trajectory(preview))
+                elif cmd == "plan" and len(rest) in (7, 8):
+                    frame = rest[7] if len(rest) == 8 else "robot_base"
+                    pose = pose_arg([float(v) for v in rest[:7]], frame)
+                    preview = await planning.plan(c, pose=pose)
+                    print(planning.describe_trajectory(preview))
+                elif cmd == "edit" and len(rest) == 8 and preview is not None:
+                    q = [math.radians(float(v)) for v in rest[1:]]
+                    preview = await planning.edit(c, preview, int(rest[0]), joints=q)
+                    print(planning.describe_trajectory(preview))
+                elif cmd == "cancel":
+                    r = await planning.cancel(c)
+                    print(f"cancelled request {r.get('cancelled') or '(nothing was planning)'}")
                 elif cmd == "confirm":
                     if preview is None:
                         print("nothing previewed")
@@ -362,6 +458,8 @@ COMMANDS = {
     "hmd": cmd_hmd,
     "lease": cmd_lease,
     "move-to": cmd_move_to,
+    "plan": cmd_plan,
+    "edit": cmd_edit,
     "console": cmd_console,
 }
 

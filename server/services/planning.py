@@ -146,6 +146,9 @@ class PlanningServiceConfig(ServiceConfig):
     palm_radius_m: float = Field(default=0.045, gt=0.0, le=0.2)
     hand_padding_m: float = Field(default=0.01, ge=0.0, le=0.2)
     preview_period_s: float = Field(default=0.1, gt=0.0, le=1.0, description="preview samples")
+    clearance_samples: int = Field(
+        default=12, ge=2, le=200, description="instants the preview's clearances are computed at"
+    )
     job_timeout_s: float = Field(
         default=30.0, gt=0.0, le=600.0, description="a job still running then is killed"
     )
@@ -233,12 +236,27 @@ def warm_job(ref: SceneFile | None, hold_s: float) -> int:
     """Import the planning stack and register the scene (if there is one yet); take at least
     ``hold_s`` so that jobs submitted together land on different workers."""
     t0 = time.monotonic()
-    from server.planning import api
+    import server.planning.api  # noqa: F401  (the planning stack: pinocchio, coal, OMPL, toppra)
 
     if ref is not None:
-        api.scene_for(_scene(ref))
+        _warm_plan(_scene(ref))
     time.sleep(max(0.0, hold_s - (time.monotonic() - t0)))
     return os.getpid()
+
+
+def _warm_plan(ref: str) -> None:
+    """One small plan: OMPL's and TOPP-RA's first calls cost about a second in a new process."""
+    from server import transforms as tf_
+    from server.planning import api
+    from server.planning.errors import PlanningError
+    from server.planning.robot import Kinematics
+    from server.planning.scenarios import Q_HOME
+
+    scene = api.scene_for(ref)
+    inst = scene.spec.instrument
+    T = Kinematics().fk(Q_HOME) @ (inst.T_flange_tcp if inst else np.eye(4))
+    with contextlib.suppress(PlanningError):
+        api.plan(ref, T @ tf_.translation(0.0, 0.0, -0.1), Q_HOME)
 
 
 @dataclass(frozen=True, eq=False)
@@ -267,6 +285,7 @@ def _result(
     plan: PlacementPlan,
     operator: Sequence[OperatorShape],
     period: float,
+    clearance_samples: int,
     procedure: Procedure,
     speed: float,
     t0: float,
@@ -275,17 +294,21 @@ def _result(
     from server.planning import api
     from server.planning.robot import Kinematics
 
-    pv = api.preview(ref, plan, operator, period)
+    traj = plan.trajectory
+    # clearances at no more than ``clearance_samples`` instants (a distance to a triangle mesh
+    # costs tens of ms per configuration: 50-70 ms for the built-in femur), drawn every period
+    pv = api.preview(ref, plan, operator, max(period, traj.duration / clearance_samples))
     scene = api.scene_for(ref, operator)
     inst = scene.spec.instrument
     T_flange_tcp = inst.T_flange_tcp if inst else np.eye(4)
     kin = Kinematics()
-    samples = [
-        PreviewSample(
-            t=float(t), q=_j7(q), tcp=_pa(pv.tcp[i]), links=[_pa(L) for L in pv.link_poses[i]]
-        )
-        for i, (t, q) in enumerate(zip(pv.times, pv.q, strict=True))
-    ]
+    times = np.unique(np.append(np.arange(0.0, traj.duration, period), traj.duration))
+    samples = []
+    for t in times:
+        q = traj.sample(float(t))[0]
+        links = kin.link_poses(q)
+        tcp = _pa(links[-1] @ T_flange_tcp)
+        samples.append(PreviewSample(t=float(t), q=_j7(q), tcp=tcp, links=[_pa(L) for L in links]))
     waypoints = [
         EditableWaypoint(
             index=k, t=float(pv.waypoint_times[k]), q=_j7(q), tcp=_pa(kin.fk(q) @ T_flange_tcp)
@@ -304,7 +327,6 @@ def _result(
         for name, c in sorted(pv.clearances.items())
     ]
     st = plan.times
-    traj = plan.trajectory
     seconds = time.monotonic() - t0
     preview = TrajectoryPreview(
         plan_id="0",
@@ -344,6 +366,7 @@ def plan_job(
     config: PlacementConfig,
     cancel: CancelRef,
     period: float,
+    clearance_samples: int,
     procedure: Procedure,
 ) -> PlanResult:
     """Worker: the two-stage placement plan and its preview."""
@@ -352,7 +375,9 @@ def plan_job(
     t0 = time.monotonic()
     ref = _scene(scene)
     plan = api.plan(ref, T_base_tcp, q_start, operator, config, cancel=cancel)
-    return _result(ref, plan, operator, period, procedure, config.timing.speed_factor, t0)
+    return _result(
+        ref, plan, operator, period, clearance_samples, procedure, config.timing.speed_factor, t0
+    )
 
 
 def edit_job(
@@ -365,6 +390,7 @@ def edit_job(
     config: PlacementConfig,
     cancel: CancelRef,
     period: float,
+    clearance_samples: int,
     procedure: Procedure,
 ) -> PlanResult:
     """Worker: ``plan`` with waypoint k moved, and its preview."""
@@ -373,7 +399,9 @@ def edit_job(
     t0 = time.monotonic()
     ref = _scene(scene)
     new = api.edit(ref, plan, k, q, T_base_tcp, operator, config, cancel=cancel)
-    return _result(ref, new, operator, period, procedure, config.timing.speed_factor, t0)
+    return _result(
+        ref, new, operator, period, clearance_samples, procedure, config.timing.speed_factor, t0
+    )
 
 
 def revalidate_job(
@@ -926,6 +954,7 @@ class PlanningService(Service):
             self._placement_config(speed),
             job.cancel,
             self.config.preview_period_s,
+            self.config.clearance_samples,
             scene.procedure,
         )
         owned = _Owned(result.plan, scene, scene.procedure, speed, req.session.session_id)
@@ -974,6 +1003,7 @@ class PlanningService(Service):
             self._placement_config(owned.speed),
             job.cancel,
             self.config.preview_period_s,
+            self.config.clearance_samples,
             owned.procedure,
         )
         if execution.lifecycle.latest != msg.plan_id:
