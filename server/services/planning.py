@@ -46,7 +46,7 @@ from multiprocessing import shared_memory
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from protocol.common import Pose
 from protocol.errors import ErrorCode, ProtocolError
@@ -82,8 +82,12 @@ N_FLAGS = 64
 
 
 # -- configuration ---------------------------------------------------------------------------
-class MarginsConfig(ServiceConfig):
-    """Security margins per obstacle class, metres (``enabled`` is unused here)."""
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class MarginsConfig(_Strict):
+    """Security margins per obstacle class, metres."""
 
     operator: float = Field(default=0.05, ge=0.0, le=0.5, description="operator's shapes")
     world: float = Field(default=0.01, ge=0.0, le=0.5, description="table and boxes")
@@ -93,7 +97,7 @@ class MarginsConfig(ServiceConfig):
     )
 
 
-class BoxConfig(ServiceConfig):
+class BoxConfig(_Strict):
     """An environment box in ``robot_base`` (axis-aligned), metres."""
 
     name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z][A-Za-z0-9_]*$")
