@@ -427,44 +427,45 @@ def revalidate_job(
 # -- scene description (loop side, cheap) ---------------------------------------------------
 def instrument_from_navigation(inst: Any) -> Instrument:
     """The planning shapes of navigation's instrument model (``Figure8Coil`` or
-    ``DrillInjector``): boxes and cylinders enclosing its parts, in the flange frame."""
+    ``DrillInjector``): boxes and cylinders enclosing its parts, built in its TCP frame (the
+    frame of navigation's display meshes) and mounted with its ``T_flange_tcp``."""
+    from server.planning.robot import segment_frame
     from server.planning.scene_spec import Instrument, Shape
 
     T_ft = np.asarray(inst.T_flange_tcp, dtype=np.float64)
-    z_tcp = float(T_ft[2, 3])
+    flange_in_tcp = tf.invert(T_ft)[:3, 3]
+
+    def mounted(name: str, kind: Any, size: tuple[float, ...], T_tcp_shape: np.ndarray) -> Shape:
+        return Shape(name, kind, size, T_ft @ T_tcp_shape)
+
+    def rod(name: str, r: float, a: np.ndarray, b: np.ndarray) -> Shape:
+        return mounted(name, "cylinder", (r, float(np.linalg.norm(b - a))), segment_frame(a, b))
+
     if hasattr(inst, "wing_outer_radius"):  # figure-8 coil: TCP at the winding plane's centre
-        span = 2.0 * inst.wing_outer_radius + inst.wing_separation
-        depth = 2.0 * inst.wing_outer_radius
-        bottom = z_tcp + inst.shell_thickness  # casing bottom along +z
-        top = bottom - inst.casing_thickness
-        body = Shape(
-            "coil_body",
-            "box",
-            (span, depth, inst.casing_thickness),
-            tf.translation(0.0, 0.0, (top + bottom) / 2),
+        r, sep, h, shell = (
+            inst.wing_outer_radius,
+            inst.wing_separation,
+            inst.casing_thickness,
+            inst.shell_thickness,
         )
-        stem = Shape("coil_stem", "cylinder", (0.03, max(top, 1e-3)), tf.translation(0, 0, top / 2))
-        handle = Shape(
+        top = shell - h  # the casing spans z in [shell - h, shell], bottom on the scalp side
+        body = mounted(
+            "coil_body", "box", (2 * r + sep, 2 * r, h), tf.translation(0.0, 0.0, top + h / 2)
+        )
+        start = 0.6 * r  # the handle leaves the casing along +y, flush with its bottom
+        z_h = shell - inst.handle_radius
+        handle = rod(
             "coil_handle",
-            "cylinder",
-            (inst.handle_radius, inst.handle_length),
-            tf.translation(0.0, depth / 2 + inst.handle_length / 2, top + inst.casing_thickness / 2)
-            @ tf.rot_axis((1.0, 0.0, 0.0), np.pi / 2),
+            inst.handle_radius,
+            np.array([0.0, start, z_h]),
+            np.array([0.0, start + inst.handle_length, z_h]),
         )
+        stem = rod("coil_stem", 0.03, np.array([0.0, 0.0, top]), flange_in_tcp)
         return Instrument("tms_coil", (stem, body, handle), T_ft)
-    body_end = z_tcp - inst.bit_length
-    body = Shape(
-        "drill_body",
-        "cylinder",
-        (inst.body_radius, max(body_end, 1e-3)),
-        tf.translation(0.0, 0.0, body_end / 2),
-    )
-    bit = Shape(
-        "drill_bit",
-        "cylinder",
-        (inst.bit_radius, inst.bit_length),
-        tf.translation(0.0, 0.0, body_end + inst.bit_length / 2),
-    )
+    bit_end = np.array([0.0, 0.0, -inst.bit_length])  # the bit ahead of the body, tip at z = 0
+    body_end = bit_end - np.array([0.0, 0.0, inst.body_length])
+    bit = rod("drill_bit", inst.bit_radius, bit_end, np.zeros(3))
+    body = rod("drill_body", inst.body_radius, body_end, bit_end)
     return Instrument("drill_injector", (body, bit), T_ft)
 
 
