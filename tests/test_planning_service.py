@@ -34,7 +34,7 @@ from tests.waiting import until
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.asyncio(loop_scope="module")]
 
-STAND_IN = {"services.planning.scenario_meshes": "stand_in"}
+STAND_IN = {"services.planning.scenario_meshes": "stand_in", "services.planning.warm_up": True}
 
 
 @pytest.fixture(scope="module")

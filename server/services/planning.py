@@ -156,6 +156,11 @@ class PlanningServiceConfig(ServiceConfig):
     job_timeout_s: float = Field(
         default=30.0, gt=0.0, le=600.0, description="a job still running then is killed"
     )
+    warm_up: bool = Field(
+        default=True,
+        description="at start, when there is a robot: start the pool, build the scene in every "
+        "worker and plan once (else the first request pays it)",
+    )
 
 
 # -- cancellation flags ----------------------------------------------------------------------
@@ -577,7 +582,10 @@ class PlanningService(Service):
         ctx.register(PlanRequest, self._on_plan_request, Rule.lease_holder)
         ctx.register(EditWaypoint, self._on_edit, Rule.lease_holder)
         ctx.register(CancelPlan, self._on_cancel, Rule.lease_holder)
-        self._warm = asyncio.create_task(self._warm_up(), name="planning-warm-up")
+        execution = ctx.service("execution")
+        robot = execution is not None and execution.status().ok
+        if self.config.warm_up and robot:  # without a robot nothing can be planned
+            self._warm = asyncio.create_task(self._warm_up(), name="planning-warm-up")
 
     async def stop(self) -> None:
         if self._warm is not None:
