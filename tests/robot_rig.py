@@ -24,6 +24,9 @@ SIMULATED: dict[str, Any] = {
     # the simulated controller counts a reply on time within 20 periods: these tests are about
     # the safety core, not about reply timing on a loaded 2-core machine
     "devices.iiwa.sim_on_time_periods": 20.0,
+    # the planning service's warm-up (worker processes importing the planning stack, building the
+    # scalp's hull) competes for the CPU with the FRI loop; the planning tests turn it back on
+    "services.planning.warm_up": False,
 }
 
 
