@@ -5,7 +5,9 @@ worker process."""
 from __future__ import annotations
 
 import asyncio
+import pickle
 import time
+from pathlib import Path
 
 import coal
 import numpy as np
@@ -15,13 +17,19 @@ from pydantic import ValidationError
 from protocol.messages import HmdPose
 from server import transforms as tf
 from server.navigation.instruments import DrillInjector, Figure8Coil, coil_mesh, drill_mesh
+from server.planning.errors import PlanningCancelled
+from server.planning.placement import PlacementConfig
+from server.planning.robot import Kinematics
 from server.planning.scene import coal_shape
+from server.planning.scene_spec import SceneSpec, Shape
 from server.services.planning import (
     CancelFlags,
     CancelRef,
     PlanningServiceConfig,
+    SceneFile,
     instrument_from_navigation,
     operator_shapes,
+    plan_job,
 )
 from server.workers import WorkerPool, report_progress
 
@@ -185,5 +193,32 @@ async def test_a_flag_set_by_the_daemon_is_seen_inline_by_the_worker() -> None:
                 clear = await asyncio.wait_for(job, 10.0)
                 assert clear >= 1  # it read the flag clear, then saw it set: no restart, no kill
             assert pool.status()["restarts"] == 0
+    finally:
+        flags.close()
+
+
+def test_a_set_flag_stops_the_planner_inside_plan_job(tmp_path: Path) -> None:
+    """The job's termination function reaches OMPL: with the flag set, a transfer that needs the
+    planner (a wall between start and goal) ends in the planner's own ``PlanningCancelled``; with
+    it clear, the same job plans around the wall."""
+    wall = Shape("wall", "box", (0.04, 0.5, 0.5), tf.translation(0.65, 0.0, 0.45))
+    path = tmp_path / "walled.pickle"
+    path.write_bytes(pickle.dumps(SceneSpec(boxes=(wall,)), protocol=5))
+    ref = SceneFile("walled", str(path))
+    q_left = np.array([1.2, 0.9, 0.0, -0.8, 0.0, 0.6, 0.0])
+    q_right = np.array([-1.2, 0.9, 0.0, -0.8, 0.0, 0.6, 0.0])
+    T_goal = Kinematics().fk(q_right)
+    flags = CancelFlags(2)
+    try:
+        cancel = flags.take()
+        flags.set(cancel)
+        args = (T_goal, q_left, (), PlacementConfig(), cancel, 0.1, 4, "tms")
+        with pytest.raises(PlanningCancelled) as e:
+            plan_job(ref, *args)
+        assert "after it finished" not in str(e.value)
+        clear = flags.take()
+        result = plan_job(ref, T_goal, q_left, (), PlacementConfig(), clear, 0.1, 4, "tms")
+        assert result.plan.planner != "direct"  # the wall made OMPL plan
+        np.testing.assert_allclose(result.plan.trajectory.positions[0], q_left, atol=1e-12)
     finally:
         flags.close()
