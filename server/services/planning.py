@@ -9,8 +9,9 @@ worker and refuses the confirm (refusal code ``scene``) on a collision.
 Work split:
 
 - On the event loop (cheap): validate, resolve the target pose in ``robot_base`` through the frame
-  graph, read the measured joints, build the operator's shapes from the headset's latest sample,
-  build the static scene description (``SceneSpec``) when the scene changed.
+  graph, read the measured joints, build the operator's shapes from the headset's latest sample.
+  When the scene changed, its static description (``SceneSpec``) is built and written in a
+  thread.
 - In the host's worker pool (``ctx.pool``): the scene's collision model is built once per worker
   process: the spec is written once to a file in the data directory and each worker loads and
   registers it (``api.register_scene``) the first time a job names its key, so a request carries
@@ -41,7 +42,7 @@ import tempfile
 import time
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass
 from multiprocessing import shared_memory
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -548,7 +549,6 @@ class _Counters:
     revalidations: int = 0
     revalidation_refusals: int = 0
     scenes: int = 0
-    extra: dict[str, int] = field(default_factory=dict)
 
 
 class PlanningService(Service):
@@ -605,16 +605,7 @@ class PlanningService(Service):
                 os.rmdir(self._scene_dir)
 
     def status(self) -> ServiceStatus:
-        c = self.counters
-        counters = {
-            "requests": c.requests,
-            "previews": c.previews,
-            "failed": c.failed,
-            "cancelled": c.cancelled,
-            "revalidations": c.revalidations,
-            "revalidation_refusals": c.revalidation_refusals,
-            "scenes": c.scenes,
-        }
+        counters = asdict(self.counters)
         if self._job is not None:
             detail = f"{self._job.request} #{self._job.request_id} of {self._job.client}"
             return ServiceStatus("planning", True, detail=detail, counters=counters)
@@ -764,11 +755,11 @@ class PlanningService(Service):
                 and _same_pose(s.T_base_mri, T, self.config.anatomy_tolerance_m)
             ):
                 return s
-            spec, source = self._spec(proc, anatomy, instrument, T)
             key = f"{proc}-{next(self._scene_ids)}"
             assert self._scene_dir is not None
             path = os.path.join(self._scene_dir, f"{key}.pickle")
-            await asyncio.to_thread(_write_pickle, path, spec)
+            # off the loop: loading the shipped meshes, validating and writing them
+            source = await asyncio.to_thread(self._write_spec, path, proc, anatomy, instrument, T)
             old = self._scene
             self._scene = _Scene(SceneFile(key, path), proc, T, source, anatomy_id)
             self.counters.scenes += 1
@@ -776,6 +767,19 @@ class PlanningService(Service):
                 with contextlib.suppress(OSError):
                     os.unlink(old.ref.path)
             return self._scene
+
+    def _write_spec(
+        self,
+        path: str,
+        proc: Procedure,
+        anatomy: Any,
+        instrument: Any,
+        T_base_mri: np.ndarray | None,
+    ) -> str:
+        """In a thread: build the scene description, write it to ``path``; its description."""
+        spec, source = self._spec(proc, anatomy, instrument, T_base_mri)
+        _write_pickle(path, spec)
+        return source
 
     def _spec(
         self, proc: Procedure, anatomy: Any, instrument: Any, T_base_mri: np.ndarray | None
