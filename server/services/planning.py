@@ -496,18 +496,27 @@ def operator_shapes(
     for hand in (sample.left, sample.right):
         if hand is None:
             continue
-        j = hand.joints
+        j = _hand_rows(hand)
         if "wrist" in j and "middle_proximal" in j:
-            wrist, middle = base(j["wrist"].position), base(j["middle_proximal"].position)
+            wrist, middle = base(j["wrist"][0]), base(j["middle_proximal"][0])
             out.append(capsule(wrist, middle, cfg.palm_radius_m))
         for finger in FINGERS:
-            a = j.get("thumb_proximal" if finger == "thumb" else f"{finger}_proximal")
+            a = j.get(f"{finger}_proximal")
             b = j.get(f"{finger}_tip")
             if a is None or b is None:
                 continue
-            r = max(a.radius, b.radius) + cfg.hand_padding_m
-            out.append(capsule(base(a.position), base(b.position), r))
+            r = max(a[1], b[1]) + cfg.hand_padding_m
+            out.append(capsule(base(a[0]), base(b[0]), r))
     return tuple(out)
+
+
+def _hand_rows(hand: Any) -> dict[str, tuple[Any, float]]:
+    """Joint name -> (position, radius), from a hand's ``joints`` or (protocol 1.6 and later)
+    whichever form its ``rows()`` reads."""
+    rows = getattr(hand, "rows", None)
+    if callable(rows):
+        return {n: (p, float(r)) for n, (p, _q, r) in rows().items()}
+    return {n: (j.position, float(j.radius)) for n, j in (hand.joints or {}).items()}
 
 
 @dataclass
