@@ -32,6 +32,13 @@ from protocol.navigation import (
     SimClickerAck,
     TargetState,
 )
+from protocol.planning import (
+    CancelPlan,
+    EditWaypoint,
+    PlanCancelled,
+    PlanRequest,
+    TrajectoryPreview,
+)
 from protocol.topics import (
     ClickerMessage,
     ExecutionMessage,
@@ -39,6 +46,7 @@ from protocol.topics import (
     FramesMessage,
     HmdMessage,
     InstrumentPreviewMessage,
+    PlanningMessage,
     RobotStateMessage,
     SimMessage,
     StatusMessage,
@@ -243,6 +251,9 @@ ClientMessage = Annotated[
     | ClearTarget
     | GetMesh
     | SimClicker
+    | PlanRequest
+    | EditWaypoint
+    | CancelPlan
     | Bye,
     Field(discriminator="type"),
 ]
@@ -263,6 +274,8 @@ ServerMessage = Annotated[
     | MeshInfo
     | MeshChunk
     | SimClickerAck
+    | TrajectoryPreview
+    | PlanCancelled
     | Bye
     | StatusMessage
     | FramesMessage
@@ -273,7 +286,8 @@ ServerMessage = Annotated[
     | ClickerMessage
     | ExecutionMessage
     | TargetMessage
-    | InstrumentPreviewMessage,
+    | InstrumentPreviewMessage
+    | PlanningMessage,
     Field(discriminator="type"),
 ]
 

@@ -224,6 +224,24 @@ class Legacy:
     convert: Callable[[TopicSample], TopicSample]
 
 
+# -- planning (1.8): placement planning jobs ------------------------------------------------------
+PlanningState = Literal["planning", "previewed", "failed", "cancelled"]
+
+
+class PlanningMessage(TopicSample):
+    """A planning job (``plan_request`` or ``edit_waypoint``) started, ended or was cancelled."""
+
+    type: Literal["planning"] = "planning"
+    request: Literal["plan_request", "edit_waypoint"]
+    request_id: Int = Field(ge=0, description="the request's id in its client's session")
+    session_id: str
+    client: str
+    state: PlanningState
+    plan_id: str | None = Field(default=None, description="the preview's plan id once previewed")
+    code: str = Field(default="", description="why it failed or was cancelled (machine code)")
+    message: str = Field(default="", description="the same, as a sentence for the operator")
+
+
 @dataclass(frozen=True)
 class Topic:
     name: str
@@ -265,6 +283,7 @@ TOPICS: dict[str, Topic] = {
             7,
             description="instrument pose for the target",
         ),
+        Topic("planning", PlanningMessage, "reliable", 8, description="planning jobs"),
     )
 }
 
@@ -279,6 +298,7 @@ TopicName = Literal[
     "execution",
     "target",
     "instrument_preview",
+    "planning",
 ]
 
 __all__ = [
@@ -288,6 +308,7 @@ __all__ = [
     "FramesMessage",
     "HmdMessage",
     "InstrumentPreviewMessage",
+    "PlanningMessage",
     "RobotStateMessage",
     "SimMessage",
     "StatusMessage",

@@ -21,6 +21,7 @@ FAMILIES: dict[int, str] = {
     6: "packed hands (hmd_pose and the hmd topic: 26 joints as base64 float32)",
     7: "navigation (target and instrument_preview topics, set_target, clear_target, get_mesh "
     "on the bulk lane, sim_clicker)",
+    8: "planning (plan_request, trajectory_preview, edit_waypoint, cancel_plan, planning topic)",
 }
 MINOR = max(FAMILIES)
 PACKED_HANDS_MINOR = 6  # from 1.6, hands may be sent packed (and are forwarded as they came)

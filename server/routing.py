@@ -60,6 +60,7 @@ class Route:
     handler: Handler
     rule: Rule
     owner: str  # the service (or "core") that registered it
+    since_minor: int = 0  # the protocol minor of its family: older sessions get unknown_type
 
 
 def message_type(model: type[BaseModel]) -> str:
@@ -75,13 +76,19 @@ class Router:
         self._routes: dict[str, Route] = {}
 
     def register(
-        self, model: type[BaseModel], handler: Handler, rule: Rule, *, owner: str = "core"
+        self,
+        model: type[BaseModel],
+        handler: Handler,
+        rule: Rule,
+        *,
+        owner: str = "core",
+        since_minor: int = 0,
     ) -> Route:
         kind = message_type(model)
         old = self._routes.get(kind)
         if old is not None:
             raise ValueError(f"request {kind!r} is already served by {old.owner!r}")
-        route = Route(kind, model, handler, Rule(rule), owner)
+        route = Route(kind, model, handler, Rule(rule), owner, since_minor)
         self._routes[kind] = route
         return route
 

@@ -403,6 +403,12 @@ class ClientSession:
         route = self.daemon.router.route(kind)
         if route is None:
             raise ProtocolError(ErrorCode.unknown_type, f"no service serves {kind!r} here")
+        if route.since_minor > self.minor:
+            need, have = route.since_minor, self.minor
+            raise ProtocolError(
+                ErrorCode.unknown_type,
+                f"{kind!r} needs protocol 1.{need}; this session speaks 1.{have}",
+            )
         self._check_rule(route)
         req: Request[Any] = Request(msg, self, self.daemon.clock())
         result = route.handler(req)

@@ -9,12 +9,14 @@ from server.services.base import Service
 from server.services.execution import ExecutionService
 from server.services.hmd import HmdService
 from server.services.navigation import NavigationService
+from server.services.planning import PlanningService
 from server.services.slicer import SlicerService
 
 SERVICES: tuple[type[Service], ...] = (
     HmdService,
     ExecutionService,
     NavigationService,
+    PlanningService,
     SlicerService,
 )
 

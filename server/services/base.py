@@ -69,9 +69,13 @@ class ServiceContext:
         """A service started before this one (``SERVICES`` order), or None if it is off."""
         return None if self.services is None else self.services.get(name)
 
-    def register(self, model: type[BaseModel], handler: Handler, rule: Rule) -> None:
-        """Serve request ``model`` with ``handler``, for clients that meet ``rule``."""
-        self.router.register(model, handler, rule, owner=self.name)
+    def register(
+        self, model: type[BaseModel], handler: Handler, rule: Rule, *, since_minor: int = 0
+    ) -> None:
+        """Serve request ``model`` with ``handler``, for clients that meet ``rule`` and speak
+        protocol 1.``since_minor`` or later (its family's minor; older sessions: ``unknown_type``,
+        as if the request did not exist for them)."""
+        self.router.register(model, handler, rule, owner=self.name, since_minor=since_minor)
 
 
 class Service(abc.ABC):

@@ -75,6 +75,9 @@ Revalidate = Callable[[Plan], Awaitable[Reason | None]]
 """A plan owner's check at confirm time: None if the plan is still safe, else why not."""
 
 
+EXECUTION_MINOR = 5  # the protocol family of these requests
+
+
 class ExecutionServiceConfig(ServiceConfig):
     """``[services.execution]``. Radians, seconds."""
 
@@ -142,9 +145,10 @@ class ExecutionService(Service):
     async def start(self, ctx: ServiceContext) -> None:
         self._ctx = ctx
         iiwa = ctx.devices.get("iiwa")
-        ctx.register(MoveToJoints, self._on_move_to_joints, Rule.lease_holder)
-        ctx.register(ConfirmExecute, self._on_confirm, Rule.lease_holder)
-        ctx.register(StopMotion, self._on_stop, Rule.any)
+        since = EXECUTION_MINOR
+        ctx.register(MoveToJoints, self._on_move_to_joints, Rule.lease_holder, since_minor=since)
+        ctx.register(ConfirmExecute, self._on_confirm, Rule.lease_holder, since_minor=since)
+        ctx.register(StopMotion, self._on_stop, Rule.any, since_minor=since)
         if iiwa is None:
             return  # requests are refused with the reason; status says so
         from server.devices.iiwa import IiwaService

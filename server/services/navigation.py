@@ -317,10 +317,12 @@ class NavigationService(Service):
     async def start(self, ctx: ServiceContext) -> None:
         self._ctx = ctx
         cfg = self.config
-        ctx.register(SetTarget, self._on_set_target, Rule.operator)
-        ctx.register(ClearTarget, self._on_clear_target, Rule.operator)
-        ctx.register(GetMesh, self._on_get_mesh, Rule.any)
-        ctx.register(SimClicker, self._on_sim_clicker, Rule.operator)
+        ctx.register(SetTarget, self._on_set_target, Rule.operator, since_minor=NAVIGATION_MINOR)
+        ctx.register(
+            ClearTarget, self._on_clear_target, Rule.operator, since_minor=NAVIGATION_MINOR
+        )
+        ctx.register(GetMesh, self._on_get_mesh, Rule.any, since_minor=NAVIGATION_MINOR)
+        ctx.register(SimClicker, self._on_sim_clicker, Rule.operator, since_minor=NAVIGATION_MINOR)
         builtin = cfg.builtin()
         if ctx.world is not None and builtin is not None:
             ctx.world.set_anatomy(builtin)
@@ -747,14 +749,6 @@ class NavigationService(Service):
         self._nudge_job = job
 
     # -- requests ----------------------------------------------------------------------------------
-    def _require_minor(self, req: Request[Any]) -> None:
-        if req.session.minor < NAVIGATION_MINOR:
-            raise ProtocolError(
-                ErrorCode.unknown_type,
-                f"{getattr(req.msg, 'type', '?')!r} needs protocol 1.{NAVIGATION_MINOR}; "
-                f"this session speaks 1.{req.session.minor}",
-            )
-
     def _require_targeting(self) -> Targeting:
         if self.targeting is None:
             raise ProtocolError(
@@ -771,7 +765,6 @@ class NavigationService(Service):
         )
 
     async def _on_set_target(self, req: Request[SetTarget]) -> TargetState:
-        self._require_minor(req)
         tg = self._require_targeting()
         assert self.scene is not None
         msg = req.msg
@@ -805,7 +798,6 @@ class NavigationService(Service):
         return self._state_reply(req)
 
     async def _on_clear_target(self, req: Request[ClearTarget]) -> TargetState:
-        self._require_minor(req)
         tg = self._require_targeting()
         self._nudge_step[:] = 0.0
         await self._change(tg.clear)
@@ -842,7 +834,6 @@ class NavigationService(Service):
         return blob
 
     async def _on_get_mesh(self, req: Request[GetMesh]) -> None:
-        self._require_minor(req)
         blob = await self._blob(req.msg.mesh)
         size = self.config.mesh_chunk_bytes
         count = max(1, math.ceil(len(blob.data) / size))
@@ -883,7 +874,6 @@ class NavigationService(Service):
 
     # -- the simulated clicker ---------------------------------------------------------------------
     async def _on_sim_clicker(self, req: Request[SimClicker]) -> SimClickerAck:
-        self._require_minor(req)
         ctx = self._ctx
         assert ctx is not None
         world = ctx.world
