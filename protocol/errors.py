@@ -30,6 +30,9 @@ class ErrorCode(StrEnum):
     busy = "busy"  # too many requests of this client are still running
     refused = "refused"  # a motion request or confirm refused by the safety core, with the reason
     unavailable = "unavailable"  # the device the request needs is off or not running
+    # 1.9: a calibration's samples cannot fix the result (too few, collinear, no rotation, all
+    # outside the time tolerance); the message carries the figures that made it fail
+    degenerate_input = "degenerate_input"
 
 
 class ProtocolError(Exception):
