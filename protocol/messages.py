@@ -12,6 +12,17 @@ from typing import Annotated, Literal
 
 from pydantic import Field, TypeAdapter
 
+from protocol.calibration import (
+    CalibrationCancel,
+    CalibrationFinish,
+    CalibrationResult,
+    CalibrationSample,
+    CalibrationStart,
+    CalibrationState,
+    HmdMarker,
+    SimClickerMoved,
+    SimClickerPose,
+)
 from protocol.common import Bool, Float, FrameName, Hand, Int, Pose, RequestId, Stamp, WireModel
 from protocol.errors import ErrorCode
 from protocol.execution import (
@@ -23,6 +34,7 @@ from protocol.execution import (
     StopMotion,
 )
 from protocol.topics import (
+    CalibrationMessage,
     ClickerMessage,
     ExecutionMessage,
     FrameSample,
@@ -227,6 +239,12 @@ ClientMessage = Annotated[
     | MoveToJoints
     | ConfirmExecute
     | StopMotion
+    | CalibrationStart
+    | CalibrationSample
+    | CalibrationFinish
+    | CalibrationCancel
+    | HmdMarker
+    | SimClickerPose
     | Bye,
     Field(discriminator="type"),
 ]
@@ -243,6 +261,9 @@ ServerMessage = Annotated[
     | PlanPreview
     | ExecutionStarted
     | StopAck
+    | CalibrationState
+    | CalibrationResult
+    | SimClickerMoved
     | Bye
     | StatusMessage
     | FramesMessage
@@ -251,7 +272,8 @@ ServerMessage = Annotated[
     | TrackingMessage
     | RobotStateMessage
     | ClickerMessage
-    | ExecutionMessage,
+    | ExecutionMessage
+    | CalibrationMessage,
     Field(discriminator="type"),
 ]
 

@@ -195,6 +195,68 @@ class ExecutionMessage(TopicSample):
     session_id: str | None = Field(default=None, description="the session that caused it")
 
 
+# -- calibration (1.9): calibration and registration runs -----------------------------------------
+Procedure = Literal["hmd", "pivot", "patient", "robot"]
+RunState = Literal["collecting", "moving", "solving", "done", "refused", "cancelled", "failed"]
+
+
+class Fiducial(WireModel):
+    name: Name
+    position: Vec3 = Field(description="in the anatomy frame MRI, metres")
+    digitised: Bool = False
+    error_mm: Float | None = Field(default=None, description="its residual after the fit")
+
+
+class RunStatus(WireModel):
+    """What a run has collected and what the operator should do next."""
+
+    procedure: Procedure
+    run: Int = Field(ge=0, description="the run's number, one per start")
+    state: RunState
+    samples: Int = Field(default=0, ge=0, description="samples kept")
+    rejected: Int = Field(default=0, ge=0, description="samples refused (time, staleness)")
+    needed: Int = Field(default=0, ge=0, description="samples needed before finishing")
+    residual_mm: Float | None = Field(default=None, description="current fit residual, RMS")
+    next: str = Field(default="", description="what the operator should do next")
+    reason: str = Field(default="", description="why it was refused, failed or rejected")
+    fiducials: list[Fiducial] = Field(default_factory=list, description="patient runs")
+    guide_points: list[Vec3] = Field(
+        default_factory=list,
+        description="patient runs (start reply): where to trace, on the anatomy in MRI, metres",
+    )
+    pose_index: Int | None = Field(default=None, description="robot runs: the pose previewed")
+    poses: Int | None = Field(default=None, description="robot runs: how many poses proposed")
+    plan_id: str | None = Field(default=None, description="robot runs: the previewed plan")
+
+
+class Result(WireModel):
+    """A stored calibration or registration, with its figures."""
+
+    procedure: Procedure
+    run: Int = Field(ge=0)
+    record: Int = Field(ge=0, description="its row in the store")
+    created: Float = Field(description="when it was stored, Unix seconds")
+    samples: Int = Field(ge=0)
+    inliers: Int = Field(ge=0)
+    transform: Pose = Field(description="parent <- child, the parent is the pose's frame")
+    child: FrameName
+    figures: dict[str, Float] = Field(
+        default_factory=dict,
+        description="residuals and errors (names end in _mm, _deg), see docs/calibration.md",
+    )
+    translation_mm: Float = Field(description="the run's translation error as the paper reports")
+    rotation_deg: Float = Field(description="the run's rotation error as the paper reports")
+
+
+class CalibrationMessage(TopicSample):
+    """The ``calibration`` topic (reliable): every state change of a run, and its result."""
+
+    type: Literal["calibration"] = "calibration"
+    status: RunStatus
+    result: Result | None = None
+    session_id: str | None = Field(default=None, description="the session driving the run")
+
+
 @dataclass(frozen=True)
 class Topic:
     name: str
@@ -216,15 +278,25 @@ TOPICS: dict[str, Topic] = {
         Topic("robot_state", RobotStateMessage, "latest", 2, description="iiwa state"),
         Topic("clicker", ClickerMessage, "reliable", 3, description="clicker events"),
         Topic("execution", ExecutionMessage, "reliable", 5, description="plan states, progress"),
+        Topic("calibration", CalibrationMessage, "reliable", 9, description="calibration runs"),
     )
 }
 
 TopicName = Literal[
-    "status", "frames", "hmd", "sim", "tracking", "robot_state", "clicker", "execution"
+    "status",
+    "frames",
+    "hmd",
+    "sim",
+    "tracking",
+    "robot_state",
+    "clicker",
+    "execution",
+    "calibration",
 ]
 
 __all__ = [
     "TOPICS",
+    "CalibrationMessage",
     "ClickerMessage",
     "ExecutionMessage",
     "FramesMessage",

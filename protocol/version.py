@@ -18,6 +18,8 @@ FAMILIES: dict[int, str] = {
     3: "clicker (hand-held pointer events)",
     4: "clock (server time probes answered by the client: its clock offset)",
     5: "execution (move_to_joints, plan_preview, confirm_execute, stop_motion, execution topic)",
+    9: "calibration (calibration_start/sample/finish/cancel, hmd_marker, sim_clicker_pose, "
+    "calibration topic)",
 }
 MINOR = max(FAMILIES)
 VERSION = f"{MAJOR}.{MINOR}"
