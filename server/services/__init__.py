@@ -6,10 +6,11 @@
 from __future__ import annotations
 
 from server.services.base import Service
+from server.services.calibration import CalibrationService
 from server.services.execution import ExecutionService
 from server.services.hmd import HmdService
 
-SERVICES: tuple[type[Service], ...] = (HmdService, ExecutionService)
+SERVICES: tuple[type[Service], ...] = (HmdService, ExecutionService, CalibrationService)
 
 
 def service_classes() -> dict[str, type[Service]]:
