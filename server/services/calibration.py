@@ -151,6 +151,9 @@ class CalibrationConfig(ServiceConfig):
     max_fre_mm: float = Field(default=3.0, gt=0.0)
     max_tre_mm: float = Field(default=4.0, gt=0.0)
     max_icp_rms_mm: float = Field(default=2.0, gt=0.0)
+    max_icp_shift_mm: float = Field(
+        default=5.0, gt=0.0, description="how far ICP may move the target from the fiducial fit"
+    )
     min_inlier_fraction: float = Field(default=0.8, ge=0.0, le=1.0)
     # robot
     robot_poses: int = Field(default=8, ge=3, le=60, description="poses proposed per run")
@@ -931,9 +934,17 @@ class CalibrationService(Service):
         c = self.config
         names = [n for n in c.fiducials if n in run.fiducials]
         self._too_few("fiducials digitised", len(names), 3)
-        self._too_few("surface points", len(run.surface), c.surface_min_points)
         img = np.array([c.fiducials[n] for n in names], dtype=np.float64)
         trk = np.stack([run.fiducials[n] for n in names])
+        got, want = _off_line_rms(trk), _off_line_rms(img)
+        if got < max(0.002, 0.25 * want):
+            raise ProtocolError(
+                ErrorCode.degenerate_input,
+                f"the digitised fiducials are (nearly) collinear: {got * 1e3:.2f} mm RMS from "
+                f"their best-fit line, the configured ones {want * 1e3:.1f} mm: touch each "
+                f"fiducial where it is (off_line_rms={got:.4g}, configured={want:.4g})",
+            )
+        self._too_few("surface points", len(run.surface), c.surface_min_points)
         r = await self._solve(
             patient_job,
             self._anatomy(),
@@ -959,6 +970,7 @@ class CalibrationService(Service):
                 ("FRE", figures["fre_mm"], c.max_fre_mm, "mm"),
                 ("predicted TRE", figures["predicted_tre_mm"], c.max_tre_mm, "mm"),
                 ("ICP RMS", figures["icp_rms_mm"], c.max_icp_rms_mm, "mm"),
+                ("ICP shift at the target", figures["icp_shift_mm"], c.max_icp_shift_mm, "mm"),
             )
             if v > bound
         ]
@@ -1166,6 +1178,12 @@ class CalibrationService(Service):
             )
         except Exception:
             ctx.log.exception("calibration: could not write the audit record")
+
+
+def _off_line_rms(points: np.ndarray) -> float:
+    """RMS distance of ``points`` (N, 3) from their best-fit line (principal axis)."""
+    s = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    return float(np.sqrt(np.sum(s[1:] ** 2) / len(points)))
 
 
 def _vec3(p: Any) -> tuple[float, float, float]:
