@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -318,8 +319,9 @@ async def _maybe_await(v: Any) -> Any:
 def describe(result: dict[str, Any]) -> str:
     """A calibration_result in a few lines."""
     tr = result["transform"]
+    when = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(result["created"]))
     lines = [
-        f"{result['procedure']} run {result['run']}: stored as record {result['record']}, "
+        f"{result['procedure']} run {result['run']}: stored {when} as record {result['record']}, "
         f"{result['samples']} samples ({result['inliers']} inliers)",
         f"  {tr['frame']} <- {result['child']}: position "
         f"{[round(v, 5) for v in tr['position']]} m, quaternion "

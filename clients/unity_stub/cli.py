@@ -7,6 +7,9 @@ rams-stub lease [--force]              take the control lease and hold it until 
 rams-stub move-to --named park         take the lease, preview, ask, confirm, follow to the end
 rams-stub console                      one session, commands typed by hand (lease, move-to,
                                        confirm, stop, status, quit)
+rams-stub calibrate hmd|pivot|register|robot
+                                       a calibration run with simulated measurements (needs a
+                                       simulated daemon); prints the stored result
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from clients.unity_stub import motion
+from clients.unity_stub import calibrate, motion
 from clients.unity_stub.client import StubClient, StubError
 from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS, scenario
 from clients.unity_stub.unity import Vec3, quat_conj, rotate
@@ -64,6 +67,18 @@ def build_parser() -> argparse.ArgumentParser:
     mv.add_argument("--yes", action="store_true", help="confirm without asking")
     mv.add_argument("--force-lease", action="store_true")
     sub.add_parser("console", help="an interactive operator session")
+    ca = sub.add_parser(
+        "calibrate", help="a calibration run with simulated measurements (simulated daemon)"
+    )
+    ca.add_argument("procedure", choices=["hmd", "pivot", "register", "robot"])
+    ca.add_argument("--seed", type=int, default=1, help="of the simulated measurement noise")
+    ca.add_argument("--seconds", type=float, default=5.0, help="hmd: how long to look")
+    ca.add_argument("--hmd-noise", type=float, default=1.0, help="hmd: x the spec's IR noise")
+    ca.add_argument("--poses", type=int, default=20, help="pivot: poses")
+    ca.add_argument("--points", type=int, default=60, help="register: surface points")
+    ca.add_argument("--fle-mm", type=float, default=1.0, help="register: fiducial error")
+    ca.add_argument("--yes", action="store_true", help="robot: confirm each motion unasked")
+    ca.add_argument("--force-lease", action="store_true")
     return p
 
 
@@ -356,6 +371,50 @@ async def cmd_console(args: argparse.Namespace) -> int:
         await c.close()
 
 
+async def cmd_calibrate(args: argparse.Namespace) -> int:
+    c = _motion_client(args)
+    welcome = await c.connect()
+    try:
+        if "sim" not in welcome.get("topics", []):
+            print("rams-stub: calibrate needs a simulated daemon (the sim topic)", file=sys.stderr)
+            return 1
+        if not await _ensure_lease(c, args.force_lease):
+            return 1
+        await asyncio.sleep(0.5)  # the daemon's first clock probes of this client
+        result: dict[str, Any]
+        if args.procedure == "hmd":
+            noise = calibrate.HmdNoise().scaled(args.hmd_noise)
+            result = await calibrate.calibrate_hmd(
+                c, seconds=args.seconds, noise=noise, seed=args.seed
+            )
+        elif args.procedure == "pivot":
+            result = await calibrate.calibrate_pivot(c, poses=args.poses, seed=args.seed)
+        elif args.procedure == "register":
+            result = await calibrate.register_patient(
+                c, points=args.points, fle_m=args.fle_mm * 1e-3, seed=args.seed
+            )
+        else:
+
+            async def ask(preview: dict[str, Any]) -> bool:
+                print(motion.describe_preview(preview))
+                if args.yes:
+                    return True
+                answer = await asyncio.to_thread(input, "confirm this motion? [y/N] ")
+                return answer.strip().lower() in ("y", "yes")
+
+            result = await calibrate.register_robot(c, confirm=ask)
+            if not result:
+                print("not confirmed: the robot run was cancelled")
+                return 1
+        print(calibrate.describe(result))
+        return 0
+    except StubError as e:
+        print(f"rams-stub: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    finally:
+        await c.close()
+
+
 COMMANDS = {
     "status": cmd_status,
     "watch": cmd_watch,
@@ -363,6 +422,7 @@ COMMANDS = {
     "lease": cmd_lease,
     "move-to": cmd_move_to,
     "console": cmd_console,
+    "calibrate": cmd_calibrate,
 }
 
 

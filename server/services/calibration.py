@@ -889,6 +889,9 @@ class CalibrationService(Service):
             "rotation_mean_deg": math.degrees(r["rotation_mean"]),
             "rotation_sd_deg": math.degrees(r["rotation_sd"]),
             "rejected_samples": float(run.rejected),
+            # the estimate's own uncertainty: the per-sample spread over sqrt(inliers)
+            "standard_error_mm": t_mm / math.sqrt(r["inliers"]),
+            "standard_error_deg": r_deg / math.sqrt(r["inliers"]),
         }
         meta = {"samples": len(run.paired), "inliers": r["inliers"], "method": c.hmd_method}
         rid, created = await self._store(
