@@ -14,24 +14,24 @@ operator's part of each procedure:
   with the fiducial localisation error added (Gaussian, per axis).
 - ``robot``: requests each proposed pose's preview, confirms it, follows it to the end.
 
-The tracker's own noise is the simulated tracker's (0.25 mm RMS by default). ``numpy`` and
-``scipy`` do the matrix work; the wire stays plain dicts.
+The tracker's own noise is the simulated tracker's (0.25 mm RMS by default). Like the rest of the
+stub this needs nothing but ``protocol`` and the standard library (the Unity side has only its own
+math): poses are :class:`Rigid` (a unit quaternion and a translation).
 """
 
 from __future__ import annotations
 
 import asyncio
 import math
+import random
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-from scipy.spatial.transform import Rotation
-
 from clients.unity_stub import motion
 from clients.unity_stub.client import StubClient
+from clients.unity_stub.unity import Quat, Vec3, quat_axis_angle, quat_conj, quat_mul, rotate
 
 HALF_NORMAL = math.sqrt(math.pi / 2.0)  # sigma of a zero-mean Gaussian whose mean |x| is 1
 
@@ -48,48 +48,118 @@ class HmdNoise:
         return HmdNoise(self.lateral * k, self.depth * k, self.angle * k)
 
 
+# -- small vector and pose helpers ----------------------------------------------------------------
+def add(a: Vec3, b: Vec3) -> Vec3:
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+def sub(a: Vec3, b: Vec3) -> Vec3:
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def scale(a: Vec3, k: float) -> Vec3:
+    return (a[0] * k, a[1] * k, a[2] * k)
+
+
+def dot(a: Vec3, b: Vec3) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def cross(a: Vec3, b: Vec3) -> Vec3:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def norm(a: Vec3) -> float:
+    return math.sqrt(dot(a, a))
+
+
+def unit(a: Vec3) -> Vec3:
+    return scale(a, 1.0 / norm(a))
+
+
+def quat_of_basis(x: Vec3, y: Vec3, z: Vec3) -> Quat:
+    """The rotation whose matrix has the orthonormal columns x, y, z (Shepperd's method)."""
+    m00, m11, m22 = x[0], y[1], z[2]
+    tr = m00 + m11 + m22
+    if tr > 0:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = ((y[2] - z[1]) / s, (z[0] - x[2]) / s, (x[1] - y[0]) / s, 0.25 * s)
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = (0.25 * s, (y[0] + x[1]) / s, (z[0] + x[2]) / s, (y[2] - z[1]) / s)
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = ((y[0] + x[1]) / s, 0.25 * s, (z[1] + y[2]) / s, (z[0] - x[2]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = ((z[0] + x[2]) / s, (z[1] + y[2]) / s, 0.25 * s, (x[1] - y[0]) / s)
+    n = math.sqrt(sum(c * c for c in q))
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def rotvec(v: Vec3) -> Quat:
+    angle = norm(v)
+    return (0.0, 0.0, 0.0, 1.0) if angle == 0.0 else quat_axis_angle(v, angle)
+
+
+@dataclass(frozen=True)
+class Rigid:
+    """``T_a_b`` as a unit quaternion ``q`` [x, y, z, w] and a translation ``p`` (metres)."""
+
+    q: Quat = (0.0, 0.0, 0.0, 1.0)
+    p: Vec3 = (0.0, 0.0, 0.0)
+
+    def __matmul__(self, other: Rigid) -> Rigid:
+        return Rigid(quat_mul(self.q, other.q), add(self.p, rotate(self.q, other.p)))
+
+    def inv(self) -> Rigid:
+        c = quat_conj(self.q)
+        return Rigid(c, scale(rotate(c, self.p), -1.0))
+
+    def apply(self, v: Vec3) -> Vec3:
+        return add(rotate(self.q, v), self.p)
+
+    def axis(self, k: int) -> Vec3:
+        """Column ``k`` of the rotation matrix."""
+        return rotate(self.q, ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))[k])
+
+    @classmethod
+    def from_matrix(cls, T: Sequence[Sequence[float]]) -> Rigid:
+        col = [(float(T[0][k]), float(T[1][k]), float(T[2][k])) for k in range(3)]
+        return cls(quat_of_basis(*col), (float(T[0][3]), float(T[1][3]), float(T[2][3])))
+
+    def matrix(self) -> list[list[float]]:
+        x, y, z = self.axis(0), self.axis(1), self.axis(2)
+        return [[x[i], y[i], z[i], self.p[i]] for i in range(3)] + [[0.0, 0.0, 0.0, 1.0]]
+
+
 # -- poses on the wire ----------------------------------------------------------------------------
-def matrix(pose: dict[str, Any]) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(pose["orientation"]).as_matrix()  # [x, y, z, w]
-    T[:3, 3] = pose["position"]
-    return T
+def rigid(pose: dict[str, Any]) -> Rigid:
+    q = pose["orientation"]
+    p = pose["position"]
+    return Rigid((q[0], q[1], q[2], q[3]), (p[0], p[1], p[2]))
 
 
-def pose(T: np.ndarray, frame: str, stamp: float = 0.0) -> dict[str, Any]:
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
-    return {
-        "position": [float(v) for v in T[:3, 3]],
-        "orientation": [float(v) for v in q],
-        "frame": frame,
-        "stamp": stamp,
-    }
+def pose(T: Rigid, frame: str, stamp: float = 0.0) -> dict[str, Any]:
+    return {"position": list(T.p), "orientation": list(T.q), "frame": frame, "stamp": stamp}
 
 
-def inv(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+def look_at(eye: Vec3, target: Vec3, up: Vec3) -> Rigid:
     """A frame at ``eye`` whose -z looks at ``target`` and whose y is near ``up``."""
-    z = eye - target
-    z = z / np.linalg.norm(z)
-    x = np.cross(up, z)
-    x = x / np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
-    T[:3, 3] = eye
-    return T
+    z = unit(sub(eye, target))
+    x = unit(cross(up, z))
+    return Rigid(quat_of_basis(x, cross(z, x), z), eye)
 
 
-async def truth(c: StubClient) -> dict[tuple[str, str], np.ndarray]:
+def gauss3(rng: random.Random, sigma: float) -> Vec3:
+    return (rng.gauss(0.0, sigma), rng.gauss(0.0, sigma), rng.gauss(0.0, sigma))
+
+
+async def truth(c: StubClient) -> dict[tuple[str, str], Rigid]:
     """One sample of the simulated truth: (parent, child) -> T_parent_child."""
-    sub = c.subscription("sim") or await c.subscribe("sim")
-    msg = await sub.next(timeout=5.0)
-    return {(e["parent"], e["child"]): matrix(e["pose"]) for e in msg["edges"]}
+    s = c.subscription("sim") or await c.subscribe("sim")
+    msg = await s.next(timeout=5.0)
+    return {(e["parent"], e["child"]): rigid(e["pose"]) for e in msg["edges"]}
 
 
 async def ensure_lease(c: StubClient) -> None:
@@ -98,47 +168,42 @@ async def ensure_lease(c: StubClient) -> None:
 
 
 # -- the HMD ------------------------------------------------------------------------------------
-def hmd_reading(rng: np.random.Generator, T_H_Oref: np.ndarray, noise: HmdNoise) -> np.ndarray:
+def hmd_reading(rng: random.Random, T_H_Oref: Rigid, noise: HmdNoise) -> Rigid:
     """The headset's reading of ``T_H_Oref``: orientation noise about the marker's centre,
     position noise lateral and along the line of sight."""
-    out = T_H_Oref.copy()
-    out[:3, :3] = out[:3, :3] @ Rotation.from_rotvec(rng.normal(0.0, noise.angle, 3)).as_matrix()
-    p = out[:3, 3]
-    los = p / np.linalg.norm(p)
-    a = np.cross(los, [0.0, 1.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(los, a)
-    out[:3, 3] = (
-        p
-        + los * rng.normal(0.0, noise.depth)
-        + a * rng.normal(0.0, noise.lateral)
-        + b * rng.normal(0.0, noise.lateral)
+    q = quat_mul(T_H_Oref.q, rotvec(gauss3(rng, noise.angle)))
+    p = T_H_Oref.p
+    los = unit(p)
+    a = unit(cross(los, (0.0, 1.0, 0.0)))
+    b = cross(los, a)
+    p = add(p, scale(los, rng.gauss(0.0, noise.depth)))
+    p = add(
+        p, add(scale(a, rng.gauss(0.0, noise.lateral)), scale(b, rng.gauss(0.0, noise.lateral)))
     )
-    return out
+    return Rigid(q, p)
 
 
-def head_path(T_N_W: np.ndarray, T_N_Oref: np.ndarray, up_N: np.ndarray, t: float) -> np.ndarray:
-    """``T_W_H`` at time ``t`` (s): about 0.5 m from the reference marker, looking at it, the head
+def head_path(T_N_W: Rigid, T_N_Oref: Rigid, t: float) -> Rigid:
+    """``T_W_H`` at time ``t`` (s): about 0.46 m from the reference marker, looking at it, the head
     swaying a few centimetres and turning a few degrees (slow: under 10 deg/s)."""
-    ref = T_N_Oref[:3, 3]
-    toward = T_N_W[:3, 3] - ref
-    toward -= up_N * (toward @ up_N)
-    toward /= np.linalg.norm(toward)
-    eye = ref + 0.35 * toward + 0.3 * up_N
-    T = look_at(eye, ref, up_N)
+    up = T_N_W.axis(1)  # W is gravity-aligned, Y up
+    ref = T_N_Oref.p
+    toward = sub(T_N_W.p, ref)
+    toward = unit(sub(toward, scale(up, dot(toward, up))))
+    eye = add(ref, add(scale(toward, 0.35), scale(up, 0.3)))
+    T = look_at(eye, ref, up)
     w = 2 * math.pi * t
-    sway = np.array([0.03 * math.sin(0.23 * w), 0.02 * math.sin(0.31 * w + 1), 0.0])
-    T[:3, 3] += T[:3, :3] @ sway
-    R = Rotation.from_euler(
-        "yxz",
-        [
-            math.radians(10) * math.sin(0.17 * w),
-            math.radians(7) * math.sin(0.29 * w + 2),
-            math.radians(5) * math.sin(0.13 * w + 4),
-        ],
+    sway = Rigid(
+        quat_mul(
+            quat_mul(
+                quat_axis_angle((0.0, 1.0, 0.0), math.radians(10) * math.sin(0.17 * w)),
+                quat_axis_angle((1.0, 0.0, 0.0), math.radians(7) * math.sin(0.29 * w + 2)),
+            ),
+            quat_axis_angle((0.0, 0.0, 1.0), math.radians(5) * math.sin(0.13 * w + 4)),
+        ),
+        (0.03 * math.sin(0.23 * w), 0.02 * math.sin(0.31 * w + 1), 0.0),
     )
-    T[:3, :3] = T[:3, :3] @ R.as_matrix()
-    return inv(T_N_W) @ T
+    return T_N_W.inv() @ T @ sway
 
 
 async def calibrate_hmd(
@@ -154,20 +219,19 @@ async def calibrate_hmd(
     """One HMD calibration run; the ``calibration_result`` (``stamp_offset_s`` shifts the
     marker readings' stamps: a way to send readings outside the time tolerance)."""
     noise = noise or HmdNoise()
-    rng = np.random.default_rng(seed)
+    rng = random.Random(seed)
     await ensure_lease(c)
     world = await truth(c)
     T_N_W, T_N_Oref = world[("N", "W")], world[("N", "O_ref")]
-    up = T_N_W[:3, 1]  # W is gravity-aligned, Y up
     await c.request({"type": "calibration_start", "procedure": "hmd"})
     n = int(seconds * rate_hz)
     loop = asyncio.get_running_loop()
     t0 = loop.time()
     for i in range(n):
-        T_W_H = head_path(T_N_W, T_N_Oref, up, i / rate_hz)
+        T_W_H = head_path(T_N_W, T_N_Oref, i / rate_hz)
         stamp = c.clock()
         await c.send({"type": "hmd_pose", "stamp": stamp, "head": pose(T_W_H, "W", stamp)})
-        T_H_Oref = inv(T_N_W @ T_W_H) @ T_N_Oref
+        T_H_Oref = (T_N_W @ T_W_H).inv() @ T_N_Oref
         reading = hmd_reading(rng, T_H_Oref, noise)
         s = stamp + stamp_offset_s
         await c.send({"type": "hmd_marker", "stamp": s, "pose": pose(reading, "H", s)})
@@ -179,49 +243,40 @@ async def calibrate_hmd(
 
 
 # -- the clicker --------------------------------------------------------------------------------
-async def move_clicker(c: StubClient, T_N_Oclicker: np.ndarray, timeout: float = 5.0) -> None:
+async def move_clicker(c: StubClient, T_N_Oclicker: Rigid, timeout: float = 5.0) -> None:
     """Put the simulated clicker there and wait until the tracker reports it (within 2 mm)."""
     await c.request({"type": "sim_clicker_pose", "pose": pose(T_N_Oclicker, "N")})
-    sub = c.subscription("tracking") or await c.subscribe("tracking")
+    tracking = c.subscription("tracking") or await c.subscribe("tracking")
     loop = asyncio.get_running_loop()
     end = loop.time() + timeout
     while loop.time() < end:
-        msg = await sub.next(timeout=timeout)
+        msg = await tracking.next(timeout=timeout)
         for tool in msg["tools"]:
             seen = tool["role"] == "clicker" and tool.get("pose")
-            if seen and np.linalg.norm(matrix(seen)[:3, 3] - T_N_Oclicker[:3, 3]) < 0.002:
-                await sub.next(timeout=timeout)  # one more frame: the frame graph has it too
+            if seen and norm(sub(rigid(seen).p, T_N_Oclicker.p)) < 0.002:
+                await tracking.next(timeout=timeout)  # one more frame: the frame graph has it too
                 return
     raise TimeoutError("the tracker did not report the clicker where the stub put it")
 
 
-def pivot_poses(
-    T_N_Oclicker: np.ndarray, tip: np.ndarray, count: int, rng: np.random.Generator
-) -> list[np.ndarray]:
+def pivot_poses(T_N_Oclicker: Rigid, tip: Vec3, count: int, rng: random.Random) -> list[Rigid]:
     """Clicker poses tilted 10-30 deg about the fixed tip point, in varied directions."""
-    pivot = T_N_Oclicker[:3, :3] @ tip + T_N_Oclicker[:3, 3]
+    pivot = T_N_Oclicker.apply(tip)
     out = []
     for _ in range(count):
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        R = (
-            T_N_Oclicker[:3, :3]
-            @ Rotation.from_rotvec(axis * math.radians(rng.uniform(10.0, 30.0))).as_matrix()
-        )
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = pivot - R @ tip
-        out.append(T)
+        axis = unit(gauss3(rng, 1.0))
+        q = quat_mul(T_N_Oclicker.q, quat_axis_angle(axis, math.radians(rng.uniform(10.0, 30.0))))
+        out.append(Rigid(q, sub(pivot, rotate(q, tip))))
     return out
 
 
 async def calibrate_pivot(
     c: StubClient, *, poses: int = 20, seed: int = 2, finish: bool = True
 ) -> dict[str, Any]:
-    rng = np.random.default_rng(seed)
+    rng = random.Random(seed)
     await ensure_lease(c)
     world = await truth(c)
-    tip = world[("O_clicker", "clicker_tip")][:3, 3]
+    tip = world[("O_clicker", "clicker_tip")].p
     await c.request({"type": "calibration_start", "procedure": "pivot"})
     for T in pivot_poses(world[("N", "O_clicker")], tip, poses, rng):
         await move_clicker(c, T)
@@ -232,15 +287,12 @@ async def calibrate_pivot(
 
 
 # -- patient registration -----------------------------------------------------------------------
-async def touch(c: StubClient, world: dict[tuple[str, str], np.ndarray], p_mri: np.ndarray) -> None:
+async def touch(c: StubClient, world: dict[tuple[str, str], Rigid], p_mri: Vec3) -> None:
     """Put the simulated clicker tip at ``p_mri`` (true MRI coordinates), marker as it was."""
     T_N_MRI = world[("N", "O_head")] @ world[("O_head", "MRI")]
-    tip = world[("O_clicker", "clicker_tip")][:3, 3]
-    R = world[("N", "O_clicker")][:3, :3]
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = T_N_MRI[:3, :3] @ p_mri + T_N_MRI[:3, 3] - R @ tip
-    await move_clicker(c, T)
+    tip = world[("O_clicker", "clicker_tip")].p
+    q = world[("N", "O_clicker")].q
+    await move_clicker(c, Rigid(q, sub(T_N_MRI.apply(p_mri), rotate(q, tip))))
 
 
 async def register_patient(
@@ -250,26 +302,28 @@ async def register_patient(
     surface_noise_m: float = 0.0003,
     points: int = 60,
     seed: int = 3,
-    fiducial_at: Callable[[str, np.ndarray], np.ndarray] | None = None,
+    fiducial_at: Callable[[str, Vec3], Vec3] | None = None,
     finish: bool = True,
 ) -> dict[str, Any]:
     """Digitise the fiducials (``fiducial_at(name, position)`` may move them: a wrong touch) and
     ``points`` of the proposed surface points; the ``calibration_result``."""
-    rng = np.random.default_rng(seed)
+    rng = random.Random(seed)
     await ensure_lease(c)
     world = await truth(c)
     state = await c.request({"type": "calibration_start", "procedure": "patient"}, timeout=30.0)
     for f in state["fiducials"]:
-        p = np.asarray(f["position"], dtype=np.float64)
+        x, y, z = f["position"]
+        p: Vec3 = (x, y, z)
         if fiducial_at is not None:
             p = fiducial_at(f["name"], p)
-        await touch(c, world, p + rng.normal(0.0, fle_m / math.sqrt(3.0), 3))
+        await touch(c, world, add(p, gauss3(rng, fle_m / math.sqrt(3.0))))
         await c.request(
             {"type": "calibration_sample", "procedure": "patient", "fiducial": f["name"]}
         )
     for g in state["guide_points"][:points]:
-        p = np.asarray(g, dtype=np.float64)
-        await touch(c, world, p + rng.normal(0.0, surface_noise_m / math.sqrt(3.0), 3))
+        await touch(
+            c, world, add((g[0], g[1], g[2]), gauss3(rng, surface_noise_m / math.sqrt(3.0)))
+        )
         await c.request({"type": "calibration_sample", "procedure": "patient"})
     if not finish:
         return {}

@@ -76,6 +76,7 @@ from server.frames import FrameError
 from server.routing import Request, Rule
 from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
 from server.wire import matrix_of, pose_of
+from server.workers import PoolBusy, WorkerError, WorkerTimeout
 
 if TYPE_CHECKING:
     from server.services.execution import ExecutionService
@@ -563,8 +564,7 @@ class CalibrationService(Service):
         self._numbers += 1
         run = Run(proc, self._numbers, req.session.session_id, req.session.client)
         if proc == "patient" and self.config.guide_points:
-            pool = await self._pool()
-            pts = await pool.run(
+            pts = await self._job(
                 guide_points_job, self._anatomy(), self.config.guide_points, run.number
             )
             run.guide = [_vec3(p) for p in pts]
@@ -837,10 +837,21 @@ class CalibrationService(Service):
         assert ctx is not None and ctx.start_pool is not None
         return await ctx.start_pool()
 
-    async def _solve(self, fn: Any, *args: Any) -> dict[str, Any]:
+    async def _job(self, fn: Any, *args: Any) -> Any:
+        """``fn(*args)`` in the worker pool; the pool's failures as typed protocol errors."""
         pool = await self._pool()
         try:
-            out: dict[str, Any] = await pool.run(fn, *args, timeout=self.config.solve_timeout_s)
+            return await pool.run(fn, *args, timeout=self.config.solve_timeout_s)
+        except PoolBusy:
+            raise ProtocolError(ErrorCode.busy, "the worker pool is busy: retry") from None
+        except WorkerTimeout as e:
+            raise ProtocolError(ErrorCode.refused, f"the solve was abandoned: {e}") from None
+        except WorkerError as e:
+            raise ProtocolError(ErrorCode.unavailable, f"the solve failed: {e}") from None
+
+    async def _solve(self, fn: Any, *args: Any) -> dict[str, Any]:
+        try:
+            out: dict[str, Any] = await self._job(fn, *args)
         except CalibrationError as e:
             figures = ", ".join(f"{k}={v:.4g}" for k, v in e.figures.items())
             raise ProtocolError(
