@@ -249,4 +249,4 @@ def test_service_sections_are_validated_like_device_sections() -> None:
     with pytest.raises(ConfigError, match=r"services\.hmd\.stale_after_s"):
         load_config(None, {"services.hmd.stale_after_s": "0.5"})
     off = Daemon(load_config(None, {**DEVICES_OFF, "services.hmd.enabled": False}))
-    assert [s.name for s in off._service_list] == ["execution"]
+    assert [s.name for s in off._service_list] == ["execution", "calibration"]
