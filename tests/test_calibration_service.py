@@ -140,7 +140,7 @@ async def test_pivot_patient_hmd_results_within_noise_and_reloaded_after_restart
 async def test_robot_registration_moves_only_through_confirmed_plans(tmp_path: Path) -> None:
     overrides = {
         "services.calibration.robot_poses": 4,
-        "services.calibration.robot_speed_factor": 0.5,
+        "services.calibration.robot_spread_rad": [0.1, 0.1, 0.1, 0.1, 0.4, 0.3, 0.4],
         "services.calibration.robot_settle_s": 0.1,
     }
     async with simulated_daemon(tmp_path, **overrides) as d:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from clients.unity_stub import motion
-from clients.unity_stub.client import StubClient
+from clients.unity_stub.client import StubClient, log
 from clients.unity_stub.unity import Quat, Vec3, quat_axis_angle, quat_conj, quat_mul, rotate
 
 HALF_NORMAL = math.sqrt(math.pi / 2.0)  # sigma of a zero-mean Gaussian whose mean |x| is 1
@@ -344,7 +344,10 @@ async def register_robot(
     await c.subscribe("execution")
     state = await c.request({"type": "calibration_start", "procedure": "robot"})
     run = state["run"]
-    for i in range(int(state["poses"] or 0)):
+    recorded = 0
+    for _attempt in range(3 * int(state["poses"] or 0)):  # a stopped motion is tried again
+        if recorded >= int(state["poses"] or 0):
+            break
         preview = await c.request(
             {"type": "calibration_sample", "procedure": "robot"}, timeout=10.0
         )
@@ -353,14 +356,17 @@ async def register_robot(
             return {}
         await motion.confirm(c, preview)
         final = await motion.follow(c, preview["plan_id"], timeout=60.0)
-        if final["state"] != "done":
-            raise RuntimeError(f"the motion to pose {i + 1} ended {final['state']}")
-        while True:  # the daemon records the pose once the robot is at rest
+        while True:  # the daemon records the pose once the robot is at rest, or says why not
             m = await cal.next(timeout=10.0)
             st = m["status"]
             ours = st["procedure"] == "robot" and st["run"] == run
-            if ours and st["state"] == "collecting" and (st["samples"] > i or st.get("reason")):
+            if ours and st["state"] == "collecting" and (st["samples"] > recorded or st["reason"]):
+                recorded = st["samples"]
                 break
+        if final["state"] != "done":
+            log.warning(
+                "the motion to pose %d ended %s: trying again", recorded + 1, final["state"]
+            )
     if not finish:
         return {}
     return await c.request({"type": "calibration_finish", "procedure": "robot"}, timeout=30.0)
