@@ -26,7 +26,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from protocol.common import FrameName, Name, Pose, RequestId, Stamp, WireModel
+from protocol.common import Bool, FrameName, Name, Pose, RequestId, Stamp, WireModel
 from protocol.topics import CalibrationMessage, Fiducial, Procedure, Result, RunState, RunStatus
 
 
@@ -37,6 +37,11 @@ class CalibrationStart(WireModel):
     type: Literal["calibration_start"] = "calibration_start"
     id: RequestId
     procedure: Procedure
+    auto: Bool = Field(
+        default=False,
+        description="pivot, and patient surface points: record a sample whenever the tracked "
+        "clicker has moved enough since the last one (no calibration_sample needed)",
+    )
 
 
 class CalibrationSample(WireModel):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -77,8 +78,11 @@ async def test_pivot_patient_hmd_results_within_noise_and_reloaded_after_restart
     async with simulated_daemon(tmp_path, **overrides) as d:
         assert d.world is not None
         world = d.world
-        async with rig.operator(d.port) as op:
-            watcher = await op.subscribe("calibration")
+        async with (
+            rig.operator(d.port) as op,
+            StubClient(port=d.port, name="display") as display,
+        ):
+            watcher = await display.subscribe("calibration")  # a second display follows along
             pivot = await cal.calibrate_pivot(op, poses=15)
             assert pivot["type"] == "calibration_result" and pivot["samples"] == 15
             tip = edge(d, "O_clicker", "clicker_tip")[:3, 3]
@@ -88,8 +92,10 @@ async def test_pivot_patient_hmd_results_within_noise_and_reloaded_after_restart
             bound = 4 * TRACKER_RMS * 2 / math.sqrt(15) * math.sqrt(3)
             assert np.linalg.norm(tip - world.T_O_clicker_tip[:3, 3]) < bound
             assert pivot["figures"]["rms_mm"] < 1.0
-            # the patient: fiducials with 1 mm FLE, 40 surface points with 0.3 mm noise
-            reg = await cal.register_patient(op, points=40)
+            # the patient: fiducials with 1 mm FLE, 40 surface points with 0.3 mm noise, each
+            # recorded by the daemon as the tracker sees the tip arrive (auto)
+            reg = await cal.register_patient(op, points=40, auto=True)
+            assert reg["samples"] == 4 + 40
             assert reg["procedure"] == "patient" and reg["child"] == "MRI"
             fig = reg["figures"]
             assert fig["fre_mm"] < 3.0 and fig["icp_rms_mm"] < 1.0
@@ -294,9 +300,11 @@ async def test_degenerate_and_hostile_input_gets_typed_errors_and_changes_nothin
         assert await d.store.latest_calibration("pivot:clicker") is None
         # the command line's run, once the operator above has gone (and with it the lease)
         args = cli.build_parser().parse_args(
-            ["--port", str(d.port), "calibrate", "pivot", "--poses", "8"]
+            ["--port", str(d.port), "calibrate", "pivot", "--poses", "8", "--auto"]
         )
         assert await cli.cmd_calibrate(args) == 0
         out = capsys.readouterr().out
         assert "pivot run" in out and "O_clicker <- clicker_tip" in out
+        # auto: one sample per new pose (and the pose at the start, if the tracker saw it fresh)
+        assert re.search(r"\b(8|9) samples", out), out
         assert await d.store.latest_calibration("pivot:clicker") is not None

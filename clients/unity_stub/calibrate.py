@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from clients.unity_stub import motion
-from clients.unity_stub.client import StubClient, log
+from clients.unity_stub.client import StubClient, StubError, log
 from clients.unity_stub.unity import Quat, Vec3, quat_axis_angle, quat_conj, quat_mul, rotate
 
 HALF_NORMAL = math.sqrt(math.pi / 2.0)  # sigma of a zero-mean Gaussian whose mean |x| is 1
@@ -270,17 +270,36 @@ def pivot_poses(T_N_Oclicker: Rigid, tip: Vec3, count: int, rng: random.Random) 
     return out
 
 
+async def recorded(c: StubClient, run: int, more_than: int, timeout: float = 5.0) -> int:
+    """Auto mode: wait until the run has more than ``more_than`` samples; how many."""
+    sub = c.subscription("calibration") or await c.subscribe("calibration")
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout
+    while True:
+        m = await sub.next(timeout=max(0.01, end - loop.time()))
+        st = m["status"]
+        if st["run"] == run and st["samples"] > more_than:
+            return int(st["samples"])
+
+
 async def calibrate_pivot(
-    c: StubClient, *, poses: int = 20, seed: int = 2, finish: bool = True
+    c: StubClient, *, poses: int = 20, seed: int = 2, auto: bool = False, finish: bool = True
 ) -> dict[str, Any]:
+    """``poses`` tilted poses, each sampled (``auto``: recorded by the daemon as it sees them)."""
     rng = random.Random(seed)
     await ensure_lease(c)
     world = await truth(c)
     tip = world[("O_clicker", "clicker_tip")].p
-    await c.request({"type": "calibration_start", "procedure": "pivot"})
+    if auto and c.subscription("calibration") is None:
+        await c.subscribe("calibration")
+    state = await c.request({"type": "calibration_start", "procedure": "pivot", "auto": auto})
+    count = state["samples"]
     for T in pivot_poses(world[("N", "O_clicker")], tip, poses, rng):
         await move_clicker(c, T)
-        await c.request({"type": "calibration_sample", "procedure": "pivot"})
+        if auto:
+            count = await recorded(c, state["run"], count)
+        else:
+            await c.request({"type": "calibration_sample", "procedure": "pivot"})
     if not finish:
         return {}
     return await c.request({"type": "calibration_finish", "procedure": "pivot"}, timeout=30.0)
@@ -303,6 +322,7 @@ async def register_patient(
     points: int = 60,
     seed: int = 3,
     fiducial_at: Callable[[str, Vec3], Vec3] | None = None,
+    auto: bool = False,
     finish: bool = True,
 ) -> dict[str, Any]:
     """Digitise the fiducials (``fiducial_at(name, position)`` may move them: a wrong touch) and
@@ -310,7 +330,11 @@ async def register_patient(
     rng = random.Random(seed)
     await ensure_lease(c)
     world = await truth(c)
-    state = await c.request({"type": "calibration_start", "procedure": "patient"}, timeout=30.0)
+    if auto and c.subscription("calibration") is None:
+        await c.subscribe("calibration")
+    state = await c.request(
+        {"type": "calibration_start", "procedure": "patient", "auto": auto}, timeout=30.0
+    )
     for f in state["fiducials"]:
         x, y, z = f["position"]
         p: Vec3 = (x, y, z)
@@ -320,11 +344,14 @@ async def register_patient(
         await c.request(
             {"type": "calibration_sample", "procedure": "patient", "fiducial": f["name"]}
         )
+    count = len(state["fiducials"])
     for g in state["guide_points"][:points]:
-        await touch(
-            c, world, add((g[0], g[1], g[2]), gauss3(rng, surface_noise_m / math.sqrt(3.0)))
-        )
-        await c.request({"type": "calibration_sample", "procedure": "patient"})
+        noisy = add((g[0], g[1], g[2]), gauss3(rng, surface_noise_m / math.sqrt(3.0)))
+        await touch(c, world, noisy)
+        if auto:
+            count = await recorded(c, state["run"], count)
+        else:
+            await c.request({"type": "calibration_sample", "procedure": "patient"})
     if not finish:
         return {}
     return await c.request({"type": "calibration_finish", "procedure": "patient"}, timeout=60.0)
@@ -348,8 +375,8 @@ async def register_robot(
     for _attempt in range(3 * int(state["poses"] or 0)):  # a stopped motion is tried again
         if recorded >= int(state["poses"] or 0):
             break
-        preview = await c.request(
-            {"type": "calibration_sample", "procedure": "robot"}, timeout=10.0
+        preview = await _retry_stale(
+            c, {"type": "calibration_sample", "procedure": "robot"}, timeout=10.0
         )
         if confirm is not None and not await _maybe_await(confirm(preview)):
             await c.request({"type": "calibration_cancel", "procedure": "robot"})
@@ -370,6 +397,18 @@ async def register_robot(
     if not finish:
         return {}
     return await c.request({"type": "calibration_finish", "procedure": "robot"}, timeout=30.0)
+
+
+async def _retry_stale(c: StubClient, msg: dict[str, Any], timeout: float) -> dict[str, Any]:
+    """A request refused because the robot's state was momentarily not fresh, tried again."""
+    for _ in range(4):
+        try:
+            return await c.request(msg, timeout=timeout)
+        except StubError as e:
+            if "no fresh robot state" not in e.message:
+                raise
+            await asyncio.sleep(0.2)
+    return await c.request(msg, timeout=timeout)
 
 
 async def _maybe_await(v: Any) -> Any:

@@ -75,6 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--seconds", type=float, default=5.0, help="hmd: how long to look")
     ca.add_argument("--hmd-noise", type=float, default=1.0, help="hmd: x the spec's IR noise")
     ca.add_argument("--poses", type=int, default=20, help="pivot: poses")
+    ca.add_argument(
+        "--auto",
+        action="store_true",
+        help="pivot, register (surface): the daemon records each new pose or point by itself",
+    )
     ca.add_argument("--points", type=int, default=60, help="register: surface points")
     ca.add_argument("--fle-mm", type=float, default=1.0, help="register: fiducial error")
     ca.add_argument("--yes", action="store_true", help="robot: confirm each motion unasked")
@@ -388,10 +393,12 @@ async def cmd_calibrate(args: argparse.Namespace) -> int:
                 c, seconds=args.seconds, noise=noise, seed=args.seed
             )
         elif args.procedure == "pivot":
-            result = await calibrate.calibrate_pivot(c, poses=args.poses, seed=args.seed)
+            result = await calibrate.calibrate_pivot(
+                c, poses=args.poses, seed=args.seed, auto=args.auto
+            )
         elif args.procedure == "register":
             result = await calibrate.register_patient(
-                c, points=args.points, fle_m=args.fle_mm * 1e-3, seed=args.seed
+                c, points=args.points, fle_m=args.fle_mm * 1e-3, seed=args.seed, auto=args.auto
             )
         else:
 

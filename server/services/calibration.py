@@ -124,6 +124,12 @@ class CalibrationConfig(ServiceConfig):
     world_ttl_s: float = Field(default=0.5, gt=0.0, le=10.0, description="W <- N (eq. 2) expiry")
     # pivot
     pivot_min_samples: int = Field(default=10, ge=3, le=100_000)
+    auto_angle_deg: float = Field(
+        default=5.0, gt=0.0, le=90.0, description="auto pivot: a new pose after this turn"
+    )
+    auto_distance_mm: float = Field(
+        default=3.0, gt=0.0, le=100.0, description="auto pivot / surface: or after this move"
+    )
     pivot_ransac: bool = Field(default=True, description="RANSAC over 3-pose models, then refit")
     pivot_max_rms_mm: float = Field(default=1.0, gt=0.0, description="refused above")
     clicker_tip_m: list[float] | None = Field(
@@ -291,6 +297,8 @@ class Run:
     session_id: str
     client: str
     state: RunState = "collecting"
+    auto: bool = False
+    last_auto: tuple[float, np.ndarray] | None = None  # the tracker stamp and pose last taken
     rejected: int = 0
     reason: str = ""
     residual_mm: float | None = None
@@ -471,8 +479,48 @@ class CalibrationService(Service):
                 if run is not None and run.state == "collecting" and run.pending:
                     self._pair_pending(run, ctx.clock())
                 self._update_world()
+                for run in list(self.runs.values()):
+                    if run.auto and run.state == "collecting":
+                        self._auto_sample(run)
             except Exception:
                 ctx.log.exception("calibration: the pairing step failed")
+
+    def _auto_sample(self, run: Run) -> None:
+        """Auto mode: take the tracker's newest clicker reading if the clicker moved enough
+        (pivot: ``auto_angle_deg`` or ``auto_distance_mm``, as SlicerIGT's auto pivot admits a
+        pose; surface: the tip moved ``auto_distance_mm``, once every fiducial is digitised)."""
+        ctx = self._ctx
+        assert ctx is not None
+        e = ctx.frames.edge("N", "O_clicker")
+        if e is None or (run.last_auto is not None and run.last_auto[0] == e.stamp):
+            return
+        if ctx.clock() - e.stamp > self.config.sample_max_age_s:
+            return
+        dist = self.config.auto_distance_mm * 1e-3
+        if run.procedure == "pivot":
+            T = np.asarray(e.T)
+            if run.last_auto is not None:
+                last = run.last_auto[1]
+                moved = float(np.linalg.norm(T[:3, 3] - last[:3, 3]))
+                turned = float(pose_error(last, T).rotation[0])
+                if moved < dist and turned < math.radians(self.config.auto_angle_deg):
+                    return
+            run.last_auto = (e.stamp, T)
+            run.poses.append(T)
+            run.residual_mm, run.reason = self._pivot_progress(run)
+        else:
+            if any(n not in run.fiducials for n in self.config.fiducials):
+                return
+            try:
+                tip = ctx.frames.get("O_head", "clicker_tip", max_age=self.config.sample_max_age_s)
+            except FrameError:
+                return
+            p = tip.T[:3, 3].copy()
+            if run.last_auto is not None and np.linalg.norm(p - run.last_auto[1][:3, 3]) < dist:
+                return
+            run.last_auto = (e.stamp, tip.T)
+            run.surface.append(p)
+        self._publish(run)
 
     def _tracker_at(self, child: str, at: float) -> np.ndarray:
         """``N <- child`` from the tracker's own readings at ``at`` (never via a calibration)."""
@@ -563,6 +611,7 @@ class CalibrationService(Service):
             self._end(old, "cancelled", "replaced by a new run")
         self._numbers += 1
         run = Run(proc, self._numbers, req.session.session_id, req.session.client)
+        run.auto = req.msg.auto and proc in ("pivot", "patient")
         if proc == "patient" and self.config.guide_points:
             pts = await self._job(
                 guide_points_job, self._anatomy(), self.config.guide_points, run.number
@@ -723,6 +772,7 @@ class CalibrationService(Service):
         T = self._tracked("O_head", "clicker_tip", "the clicker tip against the patient marker")
         if fiducial is not None:
             run.fiducials[fiducial] = T[:3, 3].copy()
+            run.last_auto = (-1.0, T)  # auto surface points start once the tip leaves it
         else:
             run.surface.append(T[:3, 3].copy())
 
@@ -730,7 +780,11 @@ class CalibrationService(Service):
         """Joint goals about the measured start: wrist turns about several axes (hand-eye needs
         rotations about non-parallel axes), small shoulder and elbow offsets, within limits."""
         ex = self._execution()
-        q0 = ex.measured_joints()
+        iiwa = ex._require_robot()
+        st = iiwa.latest()  # proposals only: each move is planned from fresh joints when previewed
+        if st is None:
+            raise ProtocolError(ErrorCode.unavailable, "no robot state yet: cannot propose poses")
+        q0 = np.asarray(st.snapshot.q, dtype=np.float64)
         lim = ex.core.limits()
         rng = np.random.default_rng(seed)
         spread = np.asarray(self.config.robot_spread_rad)
@@ -1137,9 +1191,10 @@ class CalibrationService(Service):
         if run.procedure == "pivot":
             n = len(run.poses)
             if n < c.pivot_min_samples:
+                how = "each new pose is recorded by itself" if run.auto else "one sample per pose"
                 return (
                     "keep the clicker tip in the divot and tilt it about 20-30 deg in two "
-                    f"directions, one sample per pose ({n}/{c.pivot_min_samples})"
+                    f"directions, {how} ({n}/{c.pivot_min_samples})"
                 )
             return "enough poses: add more, or finish"
         if run.procedure == "patient":
