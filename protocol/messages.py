@@ -12,6 +12,15 @@ from typing import Annotated, Literal
 
 from pydantic import Field, TypeAdapter
 
+from protocol.calibration import (
+    CalibrationCancel,
+    CalibrationFinish,
+    CalibrationResult,
+    CalibrationSample,
+    CalibrationStart,
+    CalibrationState,
+    HmdMarker,
+)
 from protocol.common import Bool, Float, FrameName, Hand, Int, Pose, RequestId, Stamp, WireModel
 from protocol.errors import ErrorCode
 from protocol.execution import (
@@ -40,6 +49,7 @@ from protocol.planning import (
     TrajectoryPreview,
 )
 from protocol.topics import (
+    CalibrationMessage,
     ClickerMessage,
     ExecutionMessage,
     FrameSample,
@@ -254,6 +264,11 @@ ClientMessage = Annotated[
     | PlanRequest
     | EditWaypoint
     | CancelPlan
+    | CalibrationStart
+    | CalibrationSample
+    | CalibrationFinish
+    | CalibrationCancel
+    | HmdMarker
     | Bye,
     Field(discriminator="type"),
 ]
@@ -276,6 +291,8 @@ ServerMessage = Annotated[
     | SimClickerAck
     | TrajectoryPreview
     | PlanCancelled
+    | CalibrationState
+    | CalibrationResult
     | Bye
     | StatusMessage
     | FramesMessage
@@ -287,7 +304,8 @@ ServerMessage = Annotated[
     | ExecutionMessage
     | TargetMessage
     | InstrumentPreviewMessage
-    | PlanningMessage,
+    | PlanningMessage
+    | CalibrationMessage,
     Field(discriminator="type"),
 ]
 

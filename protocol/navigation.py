@@ -65,12 +65,16 @@ class GetMesh(WireModel):
 
 
 class SimClicker(WireModel):
-    """Simulated mode: point the simulated clicker at ``aim`` and play ``script``."""
+    """Simulated mode: put the simulated clicker at ``pose``, or point it at ``aim`` (at most one
+    of them), then play ``script``."""
 
     type: Literal["sim_clicker"] = "sim_clicker"
     id: RequestId
     aim: Vec3 | None = Field(
         default=None, description="MRI point (metres) the probe's ray should pass through"
+    )
+    pose: Pose | None = Field(
+        default=None, description="the clicker marker's pose itself (frame must be 'N')"
     )
     standoff_m: Float = Field(
         default=0.05, gt=0.0, le=0.5, description="probe tip to the aimed point, metres"

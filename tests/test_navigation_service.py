@@ -175,6 +175,8 @@ async def test_a_real_mode_daemon_never_seeds_the_registration(tmp_path: Path) -
 async def test_named_and_mri_targets_with_overlay_and_robot_frames(sim: Daemon) -> None:
     d = sim
     assert d.world is not None
+    # no robot registration yet (the calibration service's simulated seed taken away)
+    assert d.frames.remove("N", "robot_base")
     async with StubClient(port=d.port, name="op", role="operator") as op:
         target = await op.subscribe("target")
         preview = await op.subscribe("instrument_preview")

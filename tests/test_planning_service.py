@@ -34,7 +34,12 @@ from tests.waiting import until
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.asyncio(loop_scope="module")]
 
-STAND_IN = {"services.planning.scenario_meshes": "stand_in", "services.planning.warm_up": True}
+# the planner's own stand-in scene (its scenario's pose, no registration chain): navigation off
+STAND_IN = {
+    "services.planning.scenario_meshes": "stand_in",
+    "services.planning.warm_up": True,
+    "services.navigation.enabled": False,
+}
 
 
 @pytest.fixture(scope="module")

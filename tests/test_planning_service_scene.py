@@ -97,9 +97,10 @@ async def test_the_navigation_target_is_planned_with_navigations_anatomy_and_coi
     tmp_path: Path,
 ) -> None:
     coil = Figure8Coil()
-    # the top of the head, the coil's winding plane its shell thickness above the scalp, z down
-    T_mri_target = tf.translation(0.0, 0.0, 0.11 + coil.shell_thickness) @ tf.rot_axis(
-        (1.0, 0.0, 0.0), np.pi
+    # the head lies supine (MNI anterior up): on the forehead's top, the coil's winding plane its
+    # shell thickness above the scalp, z down (along -y of MRI)
+    T_mri_target = tf.translation(0.0, 0.075 + coil.shell_thickness, 0.0) @ tf.rot_axis(
+        (1.0, 0.0, 0.0), np.pi / 2
     )
     nav = NavigationStandIn(T_mri_target)
     plan_svc = PlanningService(PlanningServiceConfig())

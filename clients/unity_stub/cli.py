@@ -16,6 +16,9 @@ rams-stub target --name M1_hand_left   set the target (or --mri X Y Z, --clear);
 rams-stub mesh head --out head.obj     download a mesh (bulk lane), check it, write OBJ/NPZ
 rams-stub sim-clicker --aim X Y Z --script press:0.15
                                        simulated mode: point the clicker, play gestures
+rams-stub calibrate hmd|pivot|register|robot
+                                       a calibration run with simulated measurements (needs a
+                                       simulated daemon); prints the stored result
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from clients.unity_stub import motion, planning
+from clients.unity_stub import calibrate, motion, planning
 from clients.unity_stub.client import StubClient, StubError
 from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS, scenario
 from clients.unity_stub.unity import Vec3, quat_conj, rotate
@@ -112,6 +115,23 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--aim", nargs=3, type=float, metavar="M", help="MRI point, metres")
     sc.add_argument("--standoff", type=float, default=0.05, help="tip to the point, metres")
     sc.add_argument("--script", default="", help="e.g. press:0.15,idle:0.3,stick:0.5:0.8:0")
+    ca = sub.add_parser(
+        "calibrate", help="a calibration run with simulated measurements (simulated daemon)"
+    )
+    ca.add_argument("procedure", choices=["hmd", "pivot", "register", "robot"])
+    ca.add_argument("--seed", type=int, default=1, help="of the simulated measurement noise")
+    ca.add_argument("--seconds", type=float, default=5.0, help="hmd: how long to look")
+    ca.add_argument("--hmd-noise", type=float, default=1.0, help="hmd: x the spec's IR noise")
+    ca.add_argument("--poses", type=int, default=20, help="pivot: poses")
+    ca.add_argument(
+        "--auto",
+        action="store_true",
+        help="pivot, register (surface): the daemon records each new pose or point by itself",
+    )
+    ca.add_argument("--points", type=int, default=60, help="register: surface points")
+    ca.add_argument("--fle-mm", type=float, default=1.0, help="register: fiducial error")
+    ca.add_argument("--yes", action="store_true", help="robot: confirm each motion unasked")
+    ca.add_argument("--force-lease", action="store_true")
     return p
 
 
@@ -544,6 +564,52 @@ async def cmd_sim_clicker(args: argparse.Namespace) -> int:
     return 0
 
 
+async def cmd_calibrate(args: argparse.Namespace) -> int:
+    c = _motion_client(args)
+    welcome = await c.connect()
+    try:
+        if "sim" not in welcome.get("topics", []):
+            print("rams-stub: calibrate needs a simulated daemon (the sim topic)", file=sys.stderr)
+            return 1
+        if not await _ensure_lease(c, args.force_lease):
+            return 1
+        await asyncio.sleep(0.5)  # the daemon's first clock probes of this client
+        result: dict[str, Any]
+        if args.procedure == "hmd":
+            noise = calibrate.HmdNoise().scaled(args.hmd_noise)
+            result = await calibrate.calibrate_hmd(
+                c, seconds=args.seconds, noise=noise, seed=args.seed
+            )
+        elif args.procedure == "pivot":
+            result = await calibrate.calibrate_pivot(
+                c, poses=args.poses, seed=args.seed, auto=args.auto
+            )
+        elif args.procedure == "register":
+            result = await calibrate.register_patient(
+                c, points=args.points, fle_m=args.fle_mm * 1e-3, seed=args.seed, auto=args.auto
+            )
+        else:
+
+            async def ask(preview: dict[str, Any]) -> bool:
+                print(motion.describe_preview(preview))
+                if args.yes:
+                    return True
+                answer = await asyncio.to_thread(input, "confirm this motion? [y/N] ")
+                return answer.strip().lower() in ("y", "yes")
+
+            result = await calibrate.register_robot(c, confirm=ask)
+            if not result:
+                print("not confirmed: the robot run was cancelled")
+                return 1
+        print(calibrate.describe(result))
+        return 0
+    except StubError as e:
+        print(f"rams-stub: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    finally:
+        await c.close()
+
+
 COMMANDS = {
     "status": cmd_status,
     "watch": cmd_watch,
@@ -556,6 +622,7 @@ COMMANDS = {
     "target": cmd_target,
     "mesh": cmd_mesh,
     "sim-clicker": cmd_sim_clicker,
+    "calibrate": cmd_calibrate,
 }
 
 

@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 from server.services.base import Service
+from server.services.calibration import CalibrationService
 from server.services.execution import ExecutionService
 from server.services.hmd import HmdService
 from server.services.navigation import NavigationService
@@ -16,6 +17,7 @@ SERVICES: tuple[type[Service], ...] = (
     HmdService,
     ExecutionService,
     NavigationService,
+    CalibrationService,
     PlanningService,
     SlicerService,
 )

@@ -11,10 +11,10 @@ The thin asyncio shell around ``server/navigation`` (pure). Protocol 1.7 (``prot
   holds the GIL: about 0.3 s at most for 340k triangles, measured). A
   file that cannot be used leaves the service in ``fault`` with the loader's message, which names
   the file; the daemon keeps serving.
-- **Simulated mode**: the simulated world lays the same anatomy on the table, and, until a
-  patient registration replaces it, the service seeds ``O_head <- MRI`` from the world's truth as
-  a static edge with source ``simulated_truth`` (said in ``status`` and on the ``target``
-  topic). A daemon with real devices never does.
+- **Simulated mode**: the service lays the same anatomy on the simulated world's table; until a
+  patient registration replaces it, the calibration service seeds ``O_head <- MRI`` from the
+  world's truth as a static edge with source ``simulated_truth`` (navigation says so in
+  ``status`` and on the ``target`` topic). A daemon with real devices never does.
 - **Work off the loop**: every change of the target (select, nudge, set, clear) and the pose
   computed for it run in one worker thread, in order (closest-point searches cost about 1 ms
   each on the head); joystick motion is applied every ``NUDGE_PERIOD_S``.
@@ -92,7 +92,7 @@ from server.navigation.targets import NAMED_TARGETS
 from server.navigation.tms import CoilPose, tms_coil_pose
 from server.routing import Request, Rule
 from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
-from server.wire import pose_of
+from server.wire import matrix_of, pose_of
 from server.workers import report_progress
 
 if TYPE_CHECKING:
@@ -158,9 +158,6 @@ class NavigationConfig(ServiceConfig):
     )
     mesh_chunk_bytes: int = Field(
         default=8192, ge=1024, le=1 << 20, description="bytes of mesh per mesh_chunk"
-    )
-    seed_simulated_registration: bool = Field(
-        default=True, description="simulated mode: O_head <- MRI from the truth until registered"
     )
 
     @field_validator("clicker_tip_m", "coil_tcp_in_flange_m", "drill_tcp_in_flange_m")
@@ -294,7 +291,6 @@ class NavigationService(Service):
         self._dirty = True
         self._blobs: dict[str, Blob] = {}
         self._transfers = itertools.count(1)
-        self.seeded = False
         self.counters = {
             "casts": 0,
             "selects": 0,
@@ -326,7 +322,6 @@ class NavigationService(Service):
         builtin = cfg.builtin()
         if ctx.world is not None and builtin is not None:
             ctx.world.set_anatomy(builtin)
-        self._seed_registration()
         if builtin is not None:
             self._state, self._detail = "loading", f"building the {builtin} BVH"
             t0 = time.perf_counter()
@@ -439,18 +434,6 @@ class NavigationService(Service):
         f = self._ctx.frames
         e = f.edge("O_head", "MRI") or f.edge("MRI", "O_head")
         return "" if e is None else e.source
-
-    def _seed_registration(self) -> None:
-        """Simulated mode only: the true ``O_head <- MRI`` until a registration replaces it."""
-        ctx = self._ctx
-        assert ctx is not None
-        if ctx.world is None or not self.config.seed_simulated_registration:
-            return
-        if self._registration_source():
-            return  # a registration (or an earlier seed) is there already
-        ctx.frames.set("O_head", "MRI", ctx.world.T_O_head_MRI, source=SIMULATED_TRUTH, static=True)
-        self.seeded = True
-        ctx.log.warning("navigation: O_head <- MRI seeded from the simulated truth")
 
     # -- the probe ray ---------------------------------------------------------------------------
     def _probe(self) -> tuple[np.ndarray, np.ndarray, tuple[float, float]] | str:
@@ -894,7 +877,16 @@ class NavigationService(Service):
             clicker = dev
         true_hit = None
         scene = self.scene
-        if msg.aim is not None:
+        if msg.pose is not None:
+            if msg.aim is not None:
+                raise ProtocolError(ErrorCode.invalid_message, "sim_clicker: aim or pose, not both")
+            if msg.pose.frame != "N":
+                raise ProtocolError(
+                    ErrorCode.invalid_pose,
+                    f"the clicker pose must be in frame 'N', not {msg.pose.frame!r}",
+                )
+            world.set_clicker_pose(matrix_of(msg.pose))
+        elif msg.aim is not None:
             if scene is None:
                 raise ProtocolError(ErrorCode.unavailable, f"navigation is {self._state}")
             T_N_MRI = world.T_N_MRI()
