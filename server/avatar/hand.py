@@ -1,0 +1,110 @@
+"""Tracked hand joints: validation, and the capsule that bounds their spheres.
+
+A hand arrives as a mapping from OpenXR joint name (``XR_EXT_hand_tracking``, lower case) to
+(position (3,) m, orientation quaternion [x, y, z, w], radius m); joints that are not tracked are
+absent. The radius is the joint-to-skin distance, so each joint is a sphere.
+
+The bounding capsule: axis the principal direction of the joint positions (the first right
+singular vector of the centred positions), straight part between the extreme projections of
+the joints on it, radius max_i(dist(p_i, segment) + r_i). Each joint sphere is then inside the
+capsule by construction (a point within r of the segment is inside).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from server.avatar import _checks as chk
+from server.avatar._checks import F64
+from server.avatar.errors import InvalidInput
+
+#: the 26 OpenXR hand joints in XR_EXT_hand_tracking order (PALM = 0, WRIST = 1)
+HAND_JOINTS: tuple[str, ...] = (
+    "palm",
+    "wrist",
+    *(f"thumb_{j}" for j in ("metacarpal", "proximal", "distal", "tip")),
+    *(
+        f"{finger}_{j}"
+        for finger in ("index", "middle", "ring", "little")
+        for j in ("metacarpal", "proximal", "intermediate", "distal", "tip")
+    ),
+)
+_KNOWN = frozenset(HAND_JOINTS)
+MAX_JOINT_RADIUS = 0.2  # m
+
+JointRow = tuple[ArrayLike, ArrayLike, float]
+
+
+@dataclass(frozen=True)
+class HandJoints:
+    """The tracked joints of one hand, in ``HAND_JOINTS`` order."""
+
+    names: tuple[str, ...]
+    positions: F64  # (K, 3)
+    radii: F64  # (K,)
+
+    def get(self, name: str) -> F64 | None:
+        return self.positions[self.names.index(name)] if name in self.names else None
+
+    @property
+    def wrist(self) -> F64 | None:
+        """The wrist joint, or the palm when only the palm is tracked, or None."""
+        w = self.get("wrist")
+        return w if w is not None else self.get("palm")
+
+
+def hand_joints(joints: Mapping[str, JointRow] | None, side: str) -> HandJoints | None:
+    """Validate one hand's joints; None (or an empty mapping) means the hand is not tracked."""
+    if joints is None or len(joints) == 0:
+        return None
+    if not isinstance(joints, Mapping):
+        raise InvalidInput(f"{side} hand: expected a mapping of joint name -> row")
+    unknown = sorted(str(k) for k in joints if k not in _KNOWN)
+    if unknown:
+        raise InvalidInput(f"{side} hand: not OpenXR joint names: {unknown}", count=len(unknown))
+    names = tuple(n for n in HAND_JOINTS if n in joints)
+    pos = np.empty((len(names), 3))
+    radii = np.empty(len(names))
+    for i, n in enumerate(names):
+        label = f"{side}.{n}"
+        row = joints[n]
+        try:
+            p, q, r = row
+        except (TypeError, ValueError):
+            raise InvalidInput(f"{label}: expected (position, quaternion, radius)") from None
+        pos[i] = chk.finite(p, f"{label}.position", (3,))
+        chk.unit_quaternion(q, f"{label}.orientation")
+        radii[i] = chk.non_negative(r, f"{label}.radius")
+        if radii[i] > MAX_JOINT_RADIUS:
+            raise InvalidInput(
+                f"{label}.radius {radii[i]} m is above {MAX_JOINT_RADIUS} m", radius=radii[i]
+            )
+    return HandJoints(names=names, positions=pos, radii=radii)
+
+
+def bounding_capsule(positions: ArrayLike, radii: ArrayLike) -> tuple[F64, F64, float]:
+    """(a, b, radius) of a capsule containing the spheres (positions (K, 3), radii (K,))."""
+    p = chk.finite(positions, "positions")
+    r = chk.finite(radii, "radii")
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] == 0 or r.shape != (p.shape[0],):
+        raise InvalidInput(f"positions {p.shape} and radii {r.shape}: expected (K, 3) and (K,)")
+    c = p.mean(axis=0)
+    if p.shape[0] == 1:
+        axis = np.array([1.0, 0.0, 0.0])
+    else:
+        axis = np.linalg.svd(p - c, full_matrices=False)[2][0]
+    t = (p - c) @ axis
+    a, b = c + t.min() * axis, c + t.max() * axis
+    return a, b, float((point_segment_distance(p, a, b) + r).max())
+
+
+def point_segment_distance(p: F64, a: F64, b: F64) -> F64:
+    """Distances of points (K, 3) to the segment a-b (clamped projection)."""
+    ab = b - a
+    L2 = float(ab @ ab)
+    t = np.zeros(len(p)) if L2 == 0.0 else np.clip((p - a) @ ab / L2, 0.0, 1.0)
+    return np.asarray(np.linalg.norm(p - (a + t[:, None] * ab), axis=1), dtype=np.float64)

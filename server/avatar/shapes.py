@@ -1,0 +1,312 @@
+"""The operator's avatar as collision shapes, from the headset's head pose and hand joints.
+
+``avatar_from_hmd`` runs the pipeline: torso from the head and wrists (``torso.py``), two-bone IK
+per arm toward the tracked wrist (``arm_ik.py``), then one sphere and seven capsules:
+
+| shape | straight part / centre | radius (+ margin) |
+| --- | --- | --- |
+| head (sphere) | head_back behind the eyes, in the head frame | head_radius |
+| torso | hip centre -> shoulder centre | torso_radius (hip breadth / 2) |
+| *_upper_arm | shoulder joint -> elbow | upper_arm_radius |
+| *_forearm | elbow -> the measured wrist (the IK wrist when not tracked) | forearm_radius |
+| *_hand | see below | see below |
+
+A hand with a tracked fingertip is the capsule bounding its joint spheres (``hand.py``);
+otherwise it runs from the wrist along the forearm, radius hand_radius, ending a radius short of
+the fingertip (hand length from the wrist).
+An untracked hand leaves its arm hanging straight down from the shoulder (``source`` "estimated").
+A wrist beyond the arm's reach straightens the arm toward it; the forearm capsule still ends at
+the measured wrist, so the shapes never leave a gap along a tracked arm.
+
+Frames: every input and output is in the frame of ``T_W_head`` (the headset world ``W`` by
+default), gravity-aligned with ``up`` its unit up axis (+Y in ``W``). ``transform`` re-expresses
+an avatar in another frame (e.g. ``robot_base``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from server.avatar import _checks as chk
+from server.avatar._checks import F64
+from server.avatar.arm_ik import two_bone_ik
+from server.avatar.body import BodyDimensions
+from server.avatar.errors import DegenerateInput, InvalidInput
+from server.avatar.hand import HandJoints, JointRow, bounding_capsule, hand_joints
+from server.avatar.torso import UP_W, YAW_TAU, Torso, TorsoState, estimate_torso
+
+Source = Literal["measured", "ik", "estimated"]
+Joints = Mapping[str, JointRow]
+
+# elbow poles in the chest frame (x right, y up, z back): down, slightly out and back
+_POLE_RIGHT = np.array([0.3, -1.0, 0.5])
+_POLE_LEFT = np.array([-0.3, -1.0, 0.5])
+_POLE_FALLBACK = np.array([0.0, 0.0, 1.0])  # back: used where the pole is along the arm
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A sphere (``a`` == ``b``, the centre) or a capsule (straight part ``a`` -> ``b``), metres,
+    in the avatar's frame. ``radius`` includes the margin."""
+
+    name: str
+    kind: Literal["sphere", "capsule"]
+    a: F64
+    b: F64
+    radius: float
+    source: Source
+
+    @classmethod
+    def sphere(cls, name: str, centre: F64, radius: float, source: Source) -> Shape:
+        c = np.asarray(centre, dtype=np.float64).copy()
+        return cls(name, "sphere", c, c.copy(), float(radius), source)
+
+    @classmethod
+    def capsule(cls, name: str, a: F64, b: F64, radius: float, source: Source) -> Shape:
+        pa = np.asarray(a, dtype=np.float64).copy()
+        pb = np.asarray(b, dtype=np.float64).copy()
+        return cls(name, "capsule", pa, pb, float(radius), source)
+
+    @property
+    def centre(self) -> F64:
+        return 0.5 * (self.a + self.b)
+
+    @property
+    def length(self) -> float:
+        return float(np.linalg.norm(self.b - self.a))
+
+
+@dataclass(frozen=True)
+class Skeleton:
+    """The estimated joint centres (3,) each, in the avatar's frame."""
+
+    head: F64
+    neck: F64
+    shoulder_centre: F64
+    hip: F64
+    left_shoulder: F64
+    left_elbow: F64
+    left_wrist: F64
+    right_shoulder: F64
+    right_elbow: F64
+    right_wrist: F64
+
+    def points(self) -> dict[str, F64]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class ArmStatus:
+    tracked: bool  # the wrist (or palm) was measured
+    joints: int  # how many hand joints were tracked
+    reachable: bool  # the IK reached the measured wrist (True when not tracked)
+    miss: float  # m between the measured wrist and the IK wrist
+
+
+@dataclass(frozen=True)
+class Avatar:
+    frame: str
+    shapes: tuple[Shape, ...]
+    skeleton: Skeleton
+    torso: TorsoState  # the filter state for the next update
+    chest_yaw_source: Literal["hands", "head"]
+    left: ArmStatus
+    right: ArmStatus
+
+    def shape(self, name: str) -> Shape:
+        for s in self.shapes:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    @property
+    def measured(self) -> tuple[str, ...]:
+        """Names of the shapes taken from measurements (the rest is estimated or IK)."""
+        return tuple(s.name for s in self.shapes if s.source == "measured")
+
+
+def avatar_from_hmd(
+    T_W_head: ArrayLike,
+    left_joints: Joints | None,
+    right_joints: Joints | None,
+    dims: BodyDimensions,
+    previous: Avatar | None = None,
+    dt: float = 0.0,
+    *,
+    up: ArrayLike = UP_W,
+    frame: str = "W",
+    tau: float = YAW_TAU,
+) -> Avatar:
+    """The avatar for one headset sample.
+
+    ``T_W_head``: the head pose (OpenXR VIEW: +Y up, -Z forward); ``*_joints``: name -> (position,
+    quaternion [x, y, z, w], radius) of the tracked OpenXR joints, None when the hand is not
+    tracked; ``previous``: the last avatar (its chest yaw is filtered), ``dt`` s since it."""
+    T = chk.pose(T_W_head, "T_W_head")
+    left = hand_joints(left_joints, "left")
+    right = hand_joints(right_joints, "right")
+    state = None
+    if previous is not None:
+        if previous.frame != frame:
+            raise InvalidInput(f"previous avatar is in frame {previous.frame!r}, not {frame!r}")
+        state = previous.torso
+    wl = None if left is None else left.wrist
+    wr = None if right is None else right.wrist
+    torso = estimate_torso(T, wl, wr, dims, state, dt, up=up, tau=tau)
+    u = torso.state.up
+    m = dims.margin
+
+    shapes = [
+        Shape.sphere(
+            "head",
+            T[:3, 3] + T[:3, :3] @ np.array([0.0, 0.0, dims.head_back]),
+            dims.head_radius + m,
+            "measured",
+        ),
+        Shape.capsule(
+            "torso", torso.hip, torso.shoulder_centre, dims.torso_radius + m, "estimated"
+        ),
+    ]
+    arms = {}
+    for side, hand, S, pole in (
+        ("left", left, torso.left_shoulder, _POLE_LEFT),
+        ("right", right, torso.right_shoulder, _POLE_RIGHT),
+    ):
+        arm_shapes, elbow, wrist, status = _arm(side, hand, S, pole, torso, u, dims)
+        shapes.extend(arm_shapes)
+        arms[side] = (elbow, wrist, status)
+
+    skeleton = Skeleton(
+        head=T[:3, 3].copy(),
+        neck=torso.neck,
+        shoulder_centre=torso.shoulder_centre,
+        hip=torso.hip,
+        left_shoulder=torso.left_shoulder,
+        left_elbow=arms["left"][0],
+        left_wrist=arms["left"][1],
+        right_shoulder=torso.right_shoulder,
+        right_elbow=arms["right"][0],
+        right_wrist=arms["right"][1],
+    )
+    return Avatar(
+        frame=frame,
+        shapes=tuple(shapes),
+        skeleton=skeleton,
+        torso=torso.state,
+        chest_yaw_source=torso.yaw_source,
+        left=arms["left"][2],
+        right=arms["right"][2],
+    )
+
+
+def _arm(
+    side: str,
+    hand: HandJoints | None,
+    S: F64,
+    pole: F64,
+    torso: Torso,
+    u: F64,
+    dims: BodyDimensions,
+) -> tuple[list[Shape], F64, F64, ArmStatus]:
+    m = dims.margin
+    wrist = None if hand is None else hand.wrist
+    if wrist is None:  # not tracked: hanging straight down
+        E, W = S - dims.upper_arm * u, S - dims.arm_length * u
+        status = ArmStatus(False, 0 if hand is None else len(hand.names), True, 0.0)
+        src: Source = "estimated"
+        forearm_end = W
+    else:
+        try:
+            ik = two_bone_ik(
+                S,
+                wrist,
+                dims.upper_arm,
+                dims.forearm,
+                torso.R_chest @ pole,
+                torso.R_chest @ _POLE_FALLBACK,
+            )
+            E, W = ik.elbow, ik.wrist
+            reachable, miss = bool(ik.reachable), float(ik.miss)
+        except DegenerateInput:  # the wrist on the shoulder joint: fold the arm downward
+            E, W = S - dims.upper_arm * u, wrist.copy()
+            reachable, miss = False, float(np.linalg.norm(wrist - S))
+        assert hand is not None
+        status = ArmStatus(True, len(hand.names), reachable, miss)
+        src = "ik"
+        forearm_end = wrist
+    shapes = [
+        Shape.capsule(f"{side}_upper_arm", S, E, dims.upper_arm_radius + m, src),
+        Shape.capsule(f"{side}_forearm", E, forearm_end, dims.forearm_radius + m, src),
+    ]
+    if hand is not None and any(n.endswith("_tip") for n in hand.names):
+        a, b, r = bounding_capsule(hand.positions, hand.radii)
+        shapes.append(Shape.capsule(f"{side}_hand", a, b, r + m, "measured"))
+    else:
+        d = forearm_end - E
+        n = float(np.linalg.norm(d))
+        d = -u if n < 1e-9 else d / n
+        tip = forearm_end + max(dims.hand - dims.hand_radius, 0.0) * d
+        shapes.append(
+            Shape.capsule(f"{side}_hand", forearm_end, tip, dims.hand_radius + m, "estimated")
+        )
+    return shapes, E, W, status
+
+
+def conservative_volume(
+    T_W_head_last: ArrayLike,
+    dims: BodyDimensions,
+    *,
+    up: ArrayLike = UP_W,
+    drift: float = 0.0,
+) -> Shape:
+    """The volume that replaces the avatar when the headset's data is too old: a vertical capsule
+    around the last head position, from a body height below it (the floor, for a standing
+    operator) to a reach above it, with radius
+
+        R = |neck offset| + |(shoulder_width / 2, shoulder_back)| + reach + margin + drift,
+
+    i.e. half the arm span measured from the head's vertical axis (the shoulders' offsets from the
+    head added) plus the margin. It contains every shape ``avatar_from_hmd`` can produce for a
+    body of ``dims`` whose head is at that position, in any head orientation and arm pose within
+    reach; ``drift`` (m, e.g. the operator's speed times the data's age) widens it for walking."""
+    T = chk.pose(T_W_head_last, "T_W_head_last")
+    u = chk.unit(up, "up")
+    drift = chk.non_negative(drift, "drift")
+    neck = float(np.hypot(dims.neck_down, dims.neck_back))
+    shoulder = float(np.hypot(0.5 * dims.shoulder_width, dims.shoulder_back))
+    p = T[:3, 3]
+    # every arm point lies below the top end: shoulders are at most neck - shoulder_drop high
+    rise = dims.reach + dims.margin + max(0.0, neck - dims.shoulder_drop)
+    radius = neck + shoulder + dims.reach + dims.margin + drift
+    return Shape.capsule("conservative", p - dims.height * u, p + rise * u, radius, "estimated")
+
+
+def transform_shape(shape: Shape, T_target_source: ArrayLike) -> Shape:
+    T = chk.pose(T_target_source, "T_target_source")
+    return _moved(shape, T)
+
+
+def _moved(s: Shape, T: F64) -> Shape:
+    R, t = T[:3, :3], T[:3, 3]
+    return Shape(s.name, s.kind, R @ s.a + t, R @ s.b + t, s.radius, s.source)
+
+
+def transform(avatar: Avatar, T_target_source: ArrayLike, frame: str) -> Avatar:
+    """``avatar`` expressed in ``frame``: ``T_target_source`` maps the avatar's frame to it."""
+    T = chk.pose(T_target_source, "T_target_source")
+    R, t = T[:3, :3], T[:3, 3]
+    sk = avatar.skeleton
+    return Avatar(
+        frame=frame,
+        shapes=tuple(_moved(s, T) for s in avatar.shapes),
+        skeleton=Skeleton(**{k: R @ v + t for k, v in sk.points().items()}),
+        torso=TorsoState(forward=R @ avatar.torso.forward, up=R @ avatar.torso.up),
+        chest_yaw_source=avatar.chest_yaw_source,
+        left=avatar.left,
+        right=avatar.right,
+    )
