@@ -5,9 +5,12 @@ A hand arrives as a mapping from OpenXR joint name (``XR_EXT_hand_tracking``, lo
 absent. The radius is the joint-to-skin distance, so each joint is a sphere.
 
 The bounding capsule: axis the principal direction of the joint positions (the first right
-singular vector of the centred positions), straight part between the extreme projections of
-the joints on it, radius max_i(dist(p_i, segment) + r_i). Each joint sphere is then inside the
-capsule by construction (a point within r of the segment is inside).
+singular vector of the centred positions), radius R = max_i(rho_i + r_i) with rho_i the distance
+of joint i from the axis line; then the straight part is shortened as far as the caps allow:
+joint i at axial coordinate t_i fits the end e1 iff (t_i - e1)^2 + rho_i^2 <= (R - r_i)^2, so
+e1 = max_i(t_i - s_i) and e0 = min_i(t_i + s_i) with s_i = sqrt((R - r_i)^2 - rho_i^2) (a
+sphere at their midpoint when e0 > e1). Every joint sphere is inside by construction and the
+caps end at the extreme fingertip spheres instead of a radius past them.
 """
 
 from __future__ import annotations
@@ -98,13 +101,10 @@ def bounding_capsule(positions: ArrayLike, radii: ArrayLike) -> tuple[F64, F64, 
     else:
         axis = np.linalg.svd(p - c, full_matrices=False)[2][0]
     t = (p - c) @ axis
-    a, b = c + t.min() * axis, c + t.max() * axis
-    return a, b, float((point_segment_distance(p, a, b) + r).max())
-
-
-def point_segment_distance(p: F64, a: F64, b: F64) -> F64:
-    """Distances of points (K, 3) to the segment a-b (clamped projection)."""
-    ab = b - a
-    L2 = float(ab @ ab)
-    t = np.zeros(len(p)) if L2 == 0.0 else np.clip((p - a) @ ab / L2, 0.0, 1.0)
-    return np.asarray(np.linalg.norm(p - (a + t[:, None] * ab), axis=1), dtype=np.float64)
+    rho = np.linalg.norm((p - c) - t[:, None] * axis, axis=1)
+    R = float((rho + r).max())
+    slack = np.sqrt(np.clip((R - r) ** 2 - rho**2, 0.0, None))
+    e1, e0 = float((t - slack).max()), float((t + slack).min())
+    if e0 > e1:
+        e0 = e1 = 0.5 * (e0 + e1)
+    return c + e0 * axis, c + e1 * axis, R
