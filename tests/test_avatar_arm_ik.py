@@ -138,7 +138,7 @@ def test_matches_a_constrained_optimiser() -> None:
     """The elbow is the point of the circle |E - S| = a, |E - W| = b farthest along the pole:
     SLSQP maximises pole . E on those two spheres from a perturbed start."""
     rng = np.random.default_rng(1405)
-    S, E, W, _ = forward_arms(rng, 25)
+    S, _, W, _ = forward_arms(rng, 25)
     pole = rng.normal(size=S.shape)
     ik = two_bone_ik(S, W, A, B, pole)
     for i in range(len(S)):

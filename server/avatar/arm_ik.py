@@ -104,7 +104,8 @@ def two_bone_ik(
             )
 
     d = np.clip(dist, abs(a - b), a + b)
-    reachable = (dist >= abs(a - b)) & (dist <= a + b)
+    slack = 1e-12 * (a + b)  # rounding of a target placed at exactly full stretch
+    reachable = (dist >= abs(a - b) - slack) & (dist <= a + b + slack)
     cos_alpha = np.clip((a * a + d * d - b * b) / (2.0 * a * d), -1.0, 1.0)
     cos_theta = np.clip((a * a + b * b - d * d) / (2.0 * a * b), -1.0, 1.0)
     sin_alpha = np.sqrt(1.0 - cos_alpha * cos_alpha)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -70,23 +71,43 @@ def hand_joints(joints: Mapping[str, JointRow] | None, side: str) -> HandJoints 
     if unknown:
         raise InvalidInput(f"{side} hand: not OpenXR joint names: {unknown}", count=len(unknown))
     names = tuple(n for n in HAND_JOINTS if n in joints)
-    pos = np.empty((len(names), 3))
-    radii = np.empty(len(names))
-    for i, n in enumerate(names):
-        label = f"{side}.{n}"
-        row = joints[n]
-        try:
-            p, q, r = row
-        except (TypeError, ValueError):
-            raise InvalidInput(f"{label}: expected (position, quaternion, radius)") from None
-        pos[i] = chk.finite(p, f"{label}.position", (3,))
-        chk.unit_quaternion(q, f"{label}.orientation")
-        radii[i] = chk.non_negative(r, f"{label}.radius")
-        if radii[i] > MAX_JOINT_RADIUS:
-            raise InvalidInput(
-                f"{label}.radius {radii[i]} m is above {MAX_JOINT_RADIUS} m", radius=radii[i]
-            )
+    rows = [joints[n] for n in names]
+    try:  # the whole hand as three blocks, validated at once (the 60 Hz path)
+        pos = np.array([row[0] for row in rows], dtype=np.float64)
+        quat = np.array([row[1] for row in rows], dtype=np.float64)
+        radii = np.array([row[2] for row in rows], dtype=np.float64)
+        blocks = all(len(row) == 3 for row in rows) and pos.shape == (len(rows), 3)
+        blocks = blocks and quat.shape == (len(rows), 4) and radii.shape == (len(rows),)
+    except (TypeError, ValueError, IndexError):
+        blocks = False
+    if not blocks or not (
+        np.isfinite(pos).all() and np.isfinite(quat).all() and np.isfinite(radii).all()
+    ):
+        for n, row in zip(names, rows, strict=True):
+            _check_row(f"{side}.{n}", row)  # names the first bad joint
+        raise InvalidInput(f"{side} hand: malformed joint rows")  # pragma: no cover
+    norm = np.linalg.norm(quat, axis=1)
+    bad = np.flatnonzero(
+        (np.abs(norm - 1.0) > chk.QUAT_TOL) | (radii < 0.0) | (radii > MAX_JOINT_RADIUS)
+    )
+    if bad.size:
+        i = int(bad[0])
+        _check_row(f"{side}.{names[i]}", rows[i])
     return HandJoints(names=names, positions=pos, radii=radii)
+
+
+def _check_row(label: str, row: Any) -> None:
+    try:
+        p, q, r = row
+    except (TypeError, ValueError):
+        raise InvalidInput(f"{label}: expected (position, quaternion, radius)") from None
+    chk.finite(p, f"{label}.position", (3,))
+    chk.unit_quaternion(q, f"{label}.orientation")
+    radius = chk.non_negative(r, f"{label}.radius")
+    if radius > MAX_JOINT_RADIUS:
+        raise InvalidInput(
+            f"{label}.radius {radius} m is above {MAX_JOINT_RADIUS} m", radius=radius
+        )
 
 
 def bounding_capsule(positions: ArrayLike, radii: ArrayLike) -> tuple[F64, F64, float]:

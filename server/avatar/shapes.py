@@ -245,6 +245,8 @@ def _arm(
     ]
     if hand is not None and any(n.endswith("_tip") for n in hand.names):
         a, b, r = bounding_capsule(hand.positions, hand.radii)
+        if np.linalg.norm(b - forearm_end) < np.linalg.norm(a - forearm_end):
+            a, b = b, a  # a at the wrist's end, b toward the fingers
         shapes.append(Shape.capsule(f"{side}_hand", a, b, r + m, "measured"))
     else:
         d = forearm_end - E
