@@ -33,10 +33,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from server.avatar import _checks as chk
+from server.avatar import _vec
 from server.avatar._checks import F64
 from server.avatar.arm_ik import two_bone_ik
 from server.avatar.body import BodyDimensions
-from server.avatar.errors import DegenerateInput, InvalidInput
+from server.avatar.errors import InvalidInput
 from server.avatar.hand import HandJoints, JointRow, bounding_capsule, hand_joints
 from server.avatar.torso import UP_W, YAW_TAU, Torso, TorsoState, estimate_torso
 
@@ -78,7 +79,7 @@ class Shape:
 
     @property
     def length(self) -> float:
-        return float(np.linalg.norm(self.b - self.a))
+        return _vec.norm(self.b - self.a)
 
 
 @dataclass(frozen=True)
@@ -172,14 +173,16 @@ def avatar_from_hmd(
             "torso", torso.hip, torso.shoulder_centre, dims.torso_radius + m, "estimated"
         ),
     ]
-    arms = {}
-    for side, hand, S, pole in (
+    sides = (
         ("left", left, torso.left_shoulder, _POLE_LEFT),
         ("right", right, torso.right_shoulder, _POLE_RIGHT),
-    ):
-        arm_shapes, elbow, wrist, status = _arm(side, hand, S, pole, torso, u, dims)
+    )
+    solved = _solve_arms(sides, torso, dims)
+    arms = {}
+    for (side, hand, S, _), (E, W, reachable, miss) in zip(sides, solved, strict=True):
+        arm_shapes, status = _arm_shapes(side, hand, S, E, W, reachable, miss, u, dims)
         shapes.extend(arm_shapes)
-        arms[side] = (elbow, wrist, status)
+        arms[side] = (E, W, status)
 
     skeleton = Skeleton(
         head=T[:3, 3].copy(),
@@ -204,59 +207,80 @@ def avatar_from_hmd(
     )
 
 
-def _arm(
+_Side = tuple[str, HandJoints | None, F64, F64]
+
+
+def _solve_arms(
+    sides: tuple[_Side, _Side], torso: Torso, dims: BodyDimensions
+) -> list[tuple[F64, F64, bool, float]]:
+    """(elbow, wrist, reachable, miss) per side: the tracked arms in one batched IK call; an
+    untracked arm hangs straight down; a wrist on the shoulder joint folds the arm downward."""
+    u = torso.state.up
+    out: list[tuple[F64, F64, bool, float]] = []
+    batch: list[tuple[int, F64, F64, F64]] = []  # (side, shoulder, wrist, pole)
+    for k, (_, hand, S, pole) in enumerate(sides):
+        wrist = None if hand is None else hand.wrist
+        if wrist is None:
+            out.append((S - dims.upper_arm * u, S - dims.arm_length * u, True, 0.0))
+        elif _vec.norm(wrist - S) < 1e-6:
+            out.append((S - dims.upper_arm * u, wrist.copy(), False, _vec.norm(wrist - S)))
+        else:
+            out.append((S, S, True, 0.0))  # placeholder, solved below
+            batch.append((k, S, wrist, torso.R_chest @ pole))
+    if batch:
+        ik = two_bone_ik(
+            np.stack([b[1] for b in batch]),
+            np.stack([b[2] for b in batch]),
+            dims.upper_arm,
+            dims.forearm,
+            np.stack([b[3] for b in batch]),
+            torso.R_chest @ _POLE_FALLBACK,
+        )
+        for row, (k, *_) in enumerate(batch):
+            out[k] = (ik.elbow[row], ik.wrist[row], bool(ik.reachable[row]), float(ik.miss[row]))
+    return out
+
+
+def _arm_shapes(
     side: str,
     hand: HandJoints | None,
     S: F64,
-    pole: F64,
-    torso: Torso,
+    E: F64,
+    W: F64,
+    reachable: bool,
+    miss: float,
     u: F64,
     dims: BodyDimensions,
-) -> tuple[list[Shape], F64, F64, ArmStatus]:
+) -> tuple[list[Shape], ArmStatus]:
     m = dims.margin
     wrist = None if hand is None else hand.wrist
-    if wrist is None:  # not tracked: hanging straight down
-        E, W = S - dims.upper_arm * u, S - dims.arm_length * u
-        status = ArmStatus(False, 0 if hand is None else len(hand.names), True, 0.0)
+    joints = 0 if hand is None else len(hand.names)
+    if wrist is None:
+        status = ArmStatus(False, joints, True, 0.0)
         src: Source = "estimated"
         forearm_end = W
     else:
-        try:
-            ik = two_bone_ik(
-                S,
-                wrist,
-                dims.upper_arm,
-                dims.forearm,
-                torso.R_chest @ pole,
-                torso.R_chest @ _POLE_FALLBACK,
-            )
-            E, W = ik.elbow, ik.wrist
-            reachable, miss = bool(ik.reachable), float(ik.miss)
-        except DegenerateInput:  # the wrist on the shoulder joint: fold the arm downward
-            E, W = S - dims.upper_arm * u, wrist.copy()
-            reachable, miss = False, float(np.linalg.norm(wrist - S))
-        assert hand is not None
-        status = ArmStatus(True, len(hand.names), reachable, miss)
+        status = ArmStatus(True, joints, reachable, miss)
         src = "ik"
-        forearm_end = wrist
+        forearm_end = wrist  # the measured wrist: no gap when it is out of reach
     shapes = [
         Shape.capsule(f"{side}_upper_arm", S, E, dims.upper_arm_radius + m, src),
         Shape.capsule(f"{side}_forearm", E, forearm_end, dims.forearm_radius + m, src),
     ]
     if hand is not None and any(n.endswith("_tip") for n in hand.names):
         a, b, r = bounding_capsule(hand.positions, hand.radii)
-        if np.linalg.norm(b - forearm_end) < np.linalg.norm(a - forearm_end):
+        if _vec.norm(b - forearm_end) < _vec.norm(a - forearm_end):
             a, b = b, a  # a at the wrist's end, b toward the fingers
         shapes.append(Shape.capsule(f"{side}_hand", a, b, r + m, "measured"))
     else:
         d = forearm_end - E
-        n = float(np.linalg.norm(d))
+        n = _vec.norm(d)
         d = -u if n < 1e-9 else d / n
         tip = forearm_end + max(dims.hand - dims.hand_radius, 0.0) * d
         shapes.append(
             Shape.capsule(f"{side}_hand", forearm_end, tip, dims.hand_radius + m, "estimated")
         )
-    return shapes, E, W, status
+    return shapes, status
 
 
 def conservative_volume(

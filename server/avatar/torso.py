@@ -26,6 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from server.avatar import _checks as chk
+from server.avatar import _vec
 from server.avatar._checks import F64
 from server.avatar.body import BodyDimensions
 
@@ -67,12 +68,12 @@ def horizontal(v: F64, up: F64) -> F64:
 
 def signed_angle(f0: F64, f1: F64, up: F64) -> float:
     """Angle (rad) about ``up`` from horizontal ``f0`` to horizontal ``f1``."""
-    return math.atan2(float(up @ np.cross(f0, f1)), float(f0 @ f1))
+    return math.atan2(float(up @ _vec.cross(f0, f1)), float(f0 @ f1))
 
 
 def rotate_about(f: F64, up: F64, angle: float) -> F64:
     """Horizontal ``f`` rotated about ``up`` by ``angle`` (Rodrigues with f . up = 0)."""
-    return f * math.cos(angle) + np.cross(up, f) * math.sin(angle)
+    return f * math.cos(angle) + _vec.cross(up, f) * math.sin(angle)
 
 
 def head_forward(R_head: F64, up: F64) -> F64:
@@ -83,10 +84,10 @@ def head_forward(R_head: F64, up: F64) -> F64:
     90 degrees (looking straight down, the head's +Y points forward)."""
     back, head_up = R_head[:, 2], R_head[:, 1]
     f = horizontal(-back, up) - float(-back @ up) * horizontal(head_up, up)
-    n = float(np.linalg.norm(f))
+    n = _vec.norm(f)
     if n < 1e-9:  # upside down and rolled: no yaw to speak of; any horizontal direction
         f = horizontal(np.roll(up, 1), up)
-        n = float(np.linalg.norm(f))
+        n = _vec.norm(f)
     return f / n
 
 
@@ -126,10 +127,10 @@ def estimate_torso(
     if wl is not None and wr is not None:
         ref = neck - dims.shoulder_drop * u  # at shoulder height, independent of the yaw
         hl, hr = wl - ref, wr - ref
-        nl, nr = float(np.linalg.norm(hl)), float(np.linalg.norm(hr))
+        nl, nr = _vec.norm(hl), _vec.norm(hr)
         if nl > 1e-6 and nr > 1e-6:
             s = horizontal(hl / nl + hr / nr, u)
-            ns = float(np.linalg.norm(s))
+            ns = _vec.norm(s)
             if ns > 1e-3:
                 target, source = s / ns, "hands"
                 if float(target @ f_head) < 0.0:  # hands behind the body: mirror to the front
@@ -138,13 +139,13 @@ def estimate_torso(
     target, clamped = _clamp(target, f_head, u)
     if previous is not None:
         prev = horizontal(chk.finite(previous.forward, "previous.forward", (3,)), u)
-        n = float(np.linalg.norm(prev))
+        n = _vec.norm(prev)
         if n > 1e-6:
             target, again = _clamp(smooth_yaw(prev / n, target, u, dt, tau), f_head, u)
             clamped = clamped or again
-    f = target / float(np.linalg.norm(target))
+    f = target / _vec.norm(target)
 
-    right = np.cross(f, u)
+    right = _vec.cross(f, u)
     R_chest = np.column_stack([right, u, -f])
     centre = neck - dims.shoulder_drop * u - dims.shoulder_back * f
     half = 0.5 * dims.shoulder_width * right
