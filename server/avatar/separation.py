@@ -2,13 +2,18 @@
 protective separation distance.
 
 Distances: a sphere is a capsule with a zero-length straight part, so every pair is a
-segment-segment distance minus both radii (negative: the shapes overlap by that much). The squared
-distance between P(s) = p0 + s d1 and Q(t) = q0 + t d2 is a convex quadratic on [0, 1]^2; its
-minimum is the interior stationary point (when the segments are not parallel and it lies inside)
-or lies on one of the four edges s = 0, s = 1, t = 0, t = 1, where it is a clamped projection of
-an end point onto the other segment (Ericson, *Real-Time Collision Detection*, 2005, sec. 5.1.9).
-All five candidates are evaluated for every pair at once and the smallest kept: exact, with no
-case analysis, vectorised over N x M pairs.
+segment-segment distance minus both radii (negative: the shapes overlap by that much). The
+closest points of P(s) = p0 + s d1 and Q(t) = q0 + t d2, s, t in [0, 1], follow Ericson,
+*Real-Time Collision Detection*, 2005, sec. 5.1.9: with r = p0 - q0, a = d1.d1, b = d1.d2,
+c = d1.r, e = d2.d2, f = d2.r,
+
+    s = clamp((b f - c e) / (a e - b^2), 0, 1)      (0 when the segments are parallel)
+    t = (b s + f) / e
+    t < 0: t = 0, s = clamp(-c / a, 0, 1);  t > 1: t = 1, s = clamp((b - c) / a, 0, 1)
+
+(the squared distance is a convex quadratic on [0, 1]^2, so clamping s, solving t for it and
+re-solving s for a clamped t reaches its minimum), with a point segment (a or e zero) handled
+as a projection. Exact up to rounding, branch-free with ``np.where``, vectorised over N x M pairs.
 """
 
 from __future__ import annotations
@@ -81,49 +86,42 @@ class CapsuleSet:
         return int(self.a.shape[0])
 
 
-def segment_distance(p0: F64, p1: F64, q0: F64, q1: F64) -> tuple[F64, F64, F64]:
+def segment_distance(
+    p0: ArrayLike, p1: ArrayLike, q0: ArrayLike, q1: ArrayLike
+) -> tuple[F64, F64, F64]:
     """Distance between segments p0-p1 and q0-q1 and the parameters (s, t) of a closest pair;
     arrays (..., 3) broadcast together, results (...)."""
-    p0, p1, q0, q1 = np.broadcast_arrays(p0, p1, q0, q1)
-    d1, d2, r = p1 - p0, q1 - q0, p0 - q0
+    P0, Q0 = np.asarray(p0, dtype=np.float64), np.asarray(q0, dtype=np.float64)
+    d1 = np.asarray(p1, dtype=np.float64) - P0
+    d2 = np.asarray(q1, dtype=np.float64) - Q0
+    r = P0 - Q0
     a = np.einsum("...i,...i->...", d1, d1)
     e = np.einsum("...i,...i->...", d2, d2)
     b = np.einsum("...i,...i->...", d1, d2)
     c = np.einsum("...i,...i->...", d1, r)
     f = np.einsum("...i,...i->...", d2, r)
+    a, b, c, e, f = np.broadcast_arrays(a, b, c, e, f)
+    p_line, q_line = a > _POINT, e > _POINT  # False: the segment is a point
+    a_s, e_s = np.where(p_line, a, 1.0), np.where(q_line, e, 1.0)
 
-    def ratio(num: F64, den: F64) -> F64:  # clamp(num / den, 0, 1); 0 for a point segment
-        safe = den > 0.0
-        return np.where(safe, np.clip(num / np.where(safe, den, 1.0), 0.0, 1.0), 0.0)
-
-    # interior stationary point of |r + s d1 - t d2|^2 (Cramer's rule), where not parallel
     denom = a * e - b * b
-    ok = denom > 1e-12 * a * e
-    dsafe = np.where(ok, denom, 1.0)
-    s_in, t_in = (b * f - c * e) / dsafe, (a * f - b * c) / dsafe
-    ok &= (s_in >= 0.0) & (s_in <= 1.0) & (t_in >= 0.0) & (t_in <= 1.0)
-    zero, one = np.zeros_like(a), np.ones_like(a)
-    S = np.stack(
-        [
-            np.where(ok, s_in, 0.0),
-            zero,  # s = 0: p0 onto segment q
-            one,  # s = 1: p1 onto segment q
-            ratio(-c, a),  # t = 0: q0 onto segment p
-            ratio(b - c, a),  # t = 1: q1 onto segment p
-        ]
-    )
-    T = np.stack(
-        [np.where(ok, t_in, 0.0), ratio(f, e), ratio(f + b, e), zero, one],
-    )
-    gap = r[None] + S[..., None] * d1[None] - T[..., None] * d2[None]
-    dist = np.linalg.norm(gap, axis=-1)
-    dist = np.where(np.stack([ok, *([np.ones_like(ok)] * 4)]), dist, np.inf)
-    k = np.argmin(dist, axis=0)[None]
-    return (
-        np.take_along_axis(dist, k, 0)[0],
-        np.take_along_axis(S, k, 0)[0],
-        np.take_along_axis(T, k, 0)[0],
-    )
+    skew = denom > 1e-12 * a * e
+    s = np.where(skew, _clamp((b * f - c * e) / np.where(skew, denom, 1.0)), 0.0)
+    t = (b * s + f) / e_s
+    s = np.where(t < 0.0, _clamp(-c / a_s), np.where(t > 1.0, _clamp((b - c) / a_s), s))
+    t = _clamp(t)
+    # a point p: t from projecting p0; a point q: s from projecting q0; both points: 0, 0
+    s = np.where(p_line, np.where(q_line, s, _clamp(-c / a_s)), 0.0)
+    t = np.where(q_line, np.where(p_line, t, _clamp(f / e_s)), 0.0)
+    gap = r + s[..., None] * d1 - t[..., None] * d2
+    return np.sqrt(np.einsum("...i,...i->...", gap, gap)), s, t
+
+
+_POINT = 1e-24  # m^2: a straight part shorter than 1e-12 m is a point
+
+
+def _clamp(x: F64) -> F64:
+    return np.minimum(np.maximum(x, 0.0), 1.0)
 
 
 def pairwise_distances(x: CapsuleSet, y: CapsuleSet) -> F64:
