@@ -19,7 +19,6 @@ at it (alpha = 0) and the reached wrist S + (a + b) u falls short by ``miss``; a
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -71,9 +70,24 @@ def two_bone_ik(
         ) from None
     S, W, P = (np.atleast_2d(x) for x in parts[:3])
     F = None if F0 is None else np.atleast_2d(parts[3])
+    ik = solve(S, W, a, b, P, F)
+    if not single:
+        return ik
+    return ArmIK(
+        shoulder=ik.shoulder[0],
+        elbow=ik.elbow[0],
+        wrist=ik.wrist[0],
+        target=ik.target[0],
+        reachable=ik.reachable[0],
+        elbow_angle=ik.elbow_angle[0],
+        miss=ik.miss[0],
+    )
 
+
+def solve(S: F64, W: F64, a: float, b: float, P: F64, F: F64 | None) -> ArmIK:
+    """``two_bone_ik`` on validated (N, 3) arrays (P and F (N, 3) or (3,)) and bone lengths."""
     D = W - S
-    dist = np.linalg.norm(D, axis=1)
+    dist = np.sqrt(np.einsum("ij,ij->i", D, D))
     close = dist < 1e-9 * (a + b)
     if close.any():
         i = int(np.flatnonzero(close)[0])
@@ -83,7 +97,7 @@ def two_bone_ik(
             distance=float(dist[i]),
         )
     u = D / dist[:, None]
-    v = _pole(P, u, "pole")
+    v = _pole(np.broadcast_to(P, u.shape), u, "pole")
     bad = ~np.isfinite(v[:, 0])
     if bad.any():
         if F is None:
@@ -91,39 +105,36 @@ def two_bone_ik(
             raise DegenerateInput(
                 f"pole[{i}] is along the arm: it does not fix the elbow's plane",
                 index=i,
-                sine=float(_sine(P[i], u[i])),
+                sine=float(_sine(np.broadcast_to(P, u.shape)[i], u[i])),
             )
-        v[bad] = _pole(F[bad], u[bad], "fallback_pole")
+        Fb = np.broadcast_to(F, u.shape)
+        v[bad] = _pole(Fb[bad], u[bad], "fallback_pole")
         still = ~np.isfinite(v[:, 0])
         if still.any():
             i = int(np.flatnonzero(still)[0])
             raise DegenerateInput(
                 f"pole[{i}] and fallback_pole[{i}] are both along the arm",
                 index=i,
-                sine=float(_sine(F[i], u[i])),
+                sine=float(_sine(Fb[i], u[i])),
             )
 
-    d = np.clip(dist, abs(a - b), a + b)
+    d = np.minimum(np.maximum(dist, abs(a - b)), a + b)
     slack = 1e-12 * (a + b)  # rounding of a target placed at exactly full stretch
     reachable = (dist >= abs(a - b) - slack) & (dist <= a + b + slack)
-    cos_alpha = np.clip((a * a + d * d - b * b) / (2.0 * a * d), -1.0, 1.0)
-    cos_theta = np.clip((a * a + b * b - d * d) / (2.0 * a * b), -1.0, 1.0)
+    cos_alpha = np.minimum(np.maximum((a * a + d * d - b * b) / (2.0 * a * d), -1.0), 1.0)
+    cos_theta = np.minimum(np.maximum((a * a + b * b - d * d) / (2.0 * a * b), -1.0), 1.0)
     sin_alpha = np.sqrt(1.0 - cos_alpha * cos_alpha)
     E = S + a * (cos_alpha[:, None] * u + sin_alpha[:, None] * v)
     reached = np.where(reachable[:, None], W, S + d[:, None] * u)
-    miss = np.linalg.norm(reached - W, axis=1)
-
-    def out(x: NDArray[Any]) -> NDArray[Any]:
-        return x[0] if single else x
-
+    gap = reached - W
     return ArmIK(
-        shoulder=out(S).copy(),
-        elbow=out(E),
-        wrist=out(reached).copy(),
-        target=out(W).copy(),
-        reachable=out(reachable),
-        elbow_angle=out(np.arccos(cos_theta)),
-        miss=out(miss),
+        shoulder=S.copy(),
+        elbow=E,
+        wrist=reached,
+        target=W.copy(),
+        reachable=reachable,
+        elbow_angle=np.arccos(cos_theta),
+        miss=np.sqrt(np.einsum("ij,ij->i", gap, gap)),
     )
 
 
@@ -134,12 +145,12 @@ def _sine(p: F64, u: F64) -> float:
 
 def _pole(P: F64, u: F64, name: str) -> F64:
     """Unit pole components perpendicular to u; NaN rows where the pole is along u."""
-    norm = np.linalg.norm(P, axis=1)
+    norm = np.sqrt(np.einsum("ij,ij->i", P, P))
     zero = norm == 0.0
     if zero.any():
         raise InvalidInput(f"{name}[{int(np.flatnonzero(zero)[0])}] is a zero vector")
     perp = P - np.einsum("ij,ij->i", P, u)[:, None] * u
-    n = np.linalg.norm(perp, axis=1)
+    n = np.sqrt(np.einsum("ij,ij->i", perp, perp))
     ok = n > POLE_MIN_SINE * norm
     v = np.full_like(P, np.nan)
     v[ok] = perp[ok] / n[ok, None]

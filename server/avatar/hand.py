@@ -86,7 +86,7 @@ def hand_joints(joints: Mapping[str, JointRow] | None, side: str) -> HandJoints 
         for n, row in zip(names, rows, strict=True):
             _check_row(f"{side}.{n}", row)  # names the first bad joint
         raise InvalidInput(f"{side} hand: malformed joint rows")  # pragma: no cover
-    norm = np.linalg.norm(quat, axis=1)
+    norm = np.sqrt(np.einsum("ij,ij->i", quat, quat))
     bad = np.flatnonzero(
         (np.abs(norm - 1.0) > chk.QUAT_TOL) | (radii < 0.0) | (radii > MAX_JOINT_RADIUS)
     )
@@ -116,13 +116,14 @@ def bounding_capsule(positions: ArrayLike, radii: ArrayLike) -> tuple[F64, F64, 
     r = chk.finite(radii, "radii")
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] == 0 or r.shape != (p.shape[0],):
         raise InvalidInput(f"positions {p.shape} and radii {r.shape}: expected (K, 3) and (K,)")
-    c = p.mean(axis=0)
+    c = p.sum(axis=0) / p.shape[0]
     if p.shape[0] == 1:
         axis = np.array([1.0, 0.0, 0.0])
     else:
         axis = np.linalg.svd(p - c, full_matrices=False)[2][0]
     t = (p - c) @ axis
-    rho = np.linalg.norm((p - c) - t[:, None] * axis, axis=1)
+    off = (p - c) - t[:, None] * axis
+    rho = np.sqrt(np.einsum("ij,ij->i", off, off))
     R = float((rho + r).max())
     slack = np.sqrt(np.clip((R - r) ** 2 - rho**2, 0.0, None))
     e1, e0 = float((t - slack).max()), float((t + slack).min())

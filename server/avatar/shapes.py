@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike
 from server.avatar import _checks as chk
 from server.avatar import _vec
 from server.avatar._checks import F64
-from server.avatar.arm_ik import two_bone_ik
+from server.avatar.arm_ik import solve as solve_arms
 from server.avatar.body import BodyDimensions
 from server.avatar.errors import InvalidInput
 from server.avatar.hand import HandJoints, JointRow, bounding_capsule, hand_joints
@@ -228,7 +228,7 @@ def _solve_arms(
             out.append((S, S, True, 0.0))  # placeholder, solved below
             batch.append((k, S, wrist, torso.R_chest @ pole))
     if batch:
-        ik = two_bone_ik(
+        ik = solve_arms(
             np.stack([b[1] for b in batch]),
             np.stack([b[2] for b in batch]),
             dims.upper_arm,
