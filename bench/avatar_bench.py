@@ -15,10 +15,11 @@ synthetic hands (seeded). Robot: the iiwa's link capsules (``server.planning.rob
 joint vectors; its base 0.9 m in front of the operator.
 
 Budget: p99 of avatar + transform + separation < 1000 us per sample (the event loop's longest
-callback). ``ratio`` = python-fcl median / our median for the 8 x 8 separation (how many times
+callback), timed by the thread's CPU time so that other processes on a shared machine do not
+inflate it (``--wall`` times by the wall clock; the wall-clock total is printed beside). ``ratio`` = python-fcl median / our median for the 8 x 8 separation (how many times
 faster). The last stdout line is one JSON object.
 
-    python bench/avatar_bench.py [--quick]
+    python bench/avatar_bench.py [--quick] [--wall]
 """
 
 from __future__ import annotations
@@ -78,7 +79,13 @@ def operator_samples(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray,
         c, s = math.cos(1.1 * t), math.sin(1.1 * t)
         wl = np.array([-0.22 + 0.08 * c, 1.15 + 0.08 * s, -0.35])
         wr = np.array([0.22 + 0.08 * s, 1.15 + 0.08 * c, -0.38])
-        samples.append((T, hand(rng, wl, np.array([0.0, 0.0, -1.0])), hand(rng, wr, [0, 0, -1.0])))
+        samples.append(
+            (
+                T,
+                hand(rng, wl, np.array([0.0, 0.0, -1.0])),
+                hand(rng, wr, np.array([0.0, 0.0, -1.0])),
+            )
+        )
     return samples
 
 
@@ -128,6 +135,7 @@ def fcl_min(human: list[Any], robot: list[Any]) -> tuple[float, np.ndarray]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer samples (< 30 s)")
+    ap.add_argument("--wall", action="store_true", help="time by the wall clock, not CPU time")
     args = ap.parse_args()
     n = 600 if args.quick else 6000
     rng = np.random.default_rng(14)
@@ -142,31 +150,36 @@ def main() -> None:
     qs = rng.uniform(lo, hi, (n, 7))
     robots = [robot_capsules(kin, q) for q in qs]
 
-    t_avatar, t_transform, t_sep, t_total, t_fcl = [], [], [], [], []
+    t_avatar, t_transform, t_sep, t_total, t_fcl, t_wall = [], [], [], [], [], []
+    # thread CPU time: other processes on a shared machine do not count (wall clock beside)
+    now = time.perf_counter if args.wall else time.thread_time
     worst_diff = 0.0
     previous: Avatar | None = None
     fcl_every = 10 if args.quick else 30
     for k, (T, left, right) in enumerate(samples):
         a, b, r = robots[k]
-        t0 = time.perf_counter()
+        w0 = time.perf_counter()
+        t0 = now()
         av = avatar_from_hmd(T, left, right, dims, previous, 1.0 / RATE)
-        t1 = time.perf_counter()
+        t1 = now()
         av_base = transform(av, T_base_W, "robot_base")
-        t2 = time.perf_counter()
+        t2 = now()
         human = CapsuleSet.from_shapes(av_base.shapes)
         sep = minimum_separation(human, CapsuleSet.of(a, b, r))
-        t3 = time.perf_counter()
+        t3 = now()
+        w3 = time.perf_counter()
         previous = av
         t_avatar.append((t1 - t0) * 1e6)
         t_transform.append((t2 - t1) * 1e6)
         t_sep.append((t3 - t2) * 1e6)
         t_total.append((t3 - t0) * 1e6)
+        t_wall.append((w3 - w0) * 1e6)
         if k % fcl_every == 0:
             robot_objs = fcl_objects(a, b, r)
-            t4 = time.perf_counter()
+            t4 = now()
             human_objs = fcl_objects(human.a, human.b, human.radius)
             _, D = fcl_min(human_objs, robot_objs)
-            t_fcl.append((time.perf_counter() - t4) * 1e6)
+            t_fcl.append((now() - t4) * 1e6)
             apart = sep.distances > 1e-3
             if apart.any():
                 worst_diff = max(worst_diff, float(np.abs(D - sep.distances)[apart].max()))
@@ -178,28 +191,30 @@ def main() -> None:
     Rr = np.concatenate([robots[k][2] for k in range(states)])
     swept = CapsuleSet.of(A, B, Rr)
     reps = 20 if args.quick else 100
-    t0 = time.perf_counter()
+    t0 = now()
     for _ in range(reps):
         D_swept = pairwise_distances(human, swept)
-    t_swept = (time.perf_counter() - t0) / reps * 1e6
-    t0 = time.perf_counter()
-    human_objs = fcl_objects(human.a, human.b, human.radius)
+    t_swept = (now() - t0) / reps * 1e6
     swept_objs = fcl_objects(A, B, Rr)
+    t0 = now()
+    human_objs = fcl_objects(human.a, human.b, human.radius)
     _, D_fcl_swept = fcl_min(human_objs, swept_objs)
-    t_fcl_swept = (time.perf_counter() - t0) * 1e6
+    t_fcl_swept = (now() - t0) * 1e6
     apart = D_swept > 1e-3
     worst_diff = max(worst_diff, float(np.abs(D_fcl_swept - D_swept)[apart].max()))
 
-    s_av, s_tr, s_sep, s_tot, s_fcl = (
-        stats(x) for x in (t_avatar, t_transform, t_sep, t_total, t_fcl)
+    s_av, s_tr, s_sep, s_tot, s_fcl, s_wall = (
+        stats(x) for x in (t_avatar, t_transform, t_sep, t_total, t_fcl, t_wall)
     )
-    print(f"avatar benchmark: {n} headset samples (26 joints per hand), 8 link capsules")
+    clock = "wall clock" if args.wall else "thread CPU time"
+    print(f"avatar benchmark: {n} headset samples (26 joints per hand), 8 link capsules; {clock}")
     print(f"{'step':<34}{'median us':>12}{'p99 us':>12}")
     for name, s in (
         ("avatar_from_hmd", s_av),
         ("transform to robot_base", s_tr),
         ("separation 8 x 8 (ours)", s_sep),
         ("total per sample", s_tot),
+        ("total per sample (wall clock)", s_wall),
         ("separation 8 x 8 (python-fcl)", s_fcl),
     ):
         print(f"{name:<34}{s['median_us']:>12.1f}{s['p99_us']:>12.1f}")
@@ -221,6 +236,9 @@ def main() -> None:
         "separation_p99_us": round(s_sep["p99_us"], 1),
         "total_median_us": round(s_tot["median_us"], 1),
         "total_p99_us": round(s_tot["p99_us"], 1),
+        "total_wall_median_us": round(s_wall["median_us"], 1),
+        "total_wall_p99_us": round(s_wall["p99_us"], 1),
+        "clock": clock,
         "fcl_separation_median_us": round(s_fcl["median_us"], 1),
         "trajectory_pairs": int(len(human) * len(swept)),
         "trajectory_us": round(t_swept, 1),

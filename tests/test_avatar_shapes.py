@@ -368,3 +368,57 @@ def test_the_conservative_volume_spans_floor_to_above_the_head() -> None:
     base = conservative_volume(T, DIMS)
     assert vol.radius == pytest.approx(base.radius + 0.2)
     assert base.radius >= DIMS.arm_span / 2 + DIMS.margin
+
+
+# ---- the packed-row form of a hand ------------------------------------------------------------
+
+
+def test_hand_rows_match_the_mapping_form_and_are_validated() -> None:
+    from protocol.common import pack_hand, unpack_hand
+    from server.avatar import hand_joints, hand_rows
+
+    rng = np.random.default_rng(1425)
+    joints = synthetic_hand(rng, np.array([0.2, 1.2, -0.35]), np.array([0.0, -0.2, -1.0]), UP)
+    del joints["ring_tip"]  # one joint not tracked
+    # through the wire's own packing (float32), as the service would receive it
+    wire = unpack_hand(pack_hand({k: (tuple(p), q, r) for k, (p, q, r) in joints.items()}))
+    rows = np.full((26, 8), np.nan)
+    for i, name in enumerate(HAND_JOINTS):
+        if name in wire:
+            p, q, r = wire[name]
+            rows[i] = [*p, *q, r]
+    a, b = hand_rows(rows, "left"), hand_joints(wire, "left")
+    assert a is not None and b is not None
+    assert a.names == b.names and "ring_tip" not in a.names
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.radii, b.radii)
+    T = head(0.0)
+    from_rows = avatar_from_hmd(T, a, None, DIMS)
+    from_map = avatar_from_hmd(T, wire, None, DIMS)
+    for s, t in zip(from_rows.shapes, from_map.shapes, strict=True):
+        np.testing.assert_array_equal(s.a, t.a)
+        np.testing.assert_array_equal(s.b, t.b)
+    assert hand_rows(np.full((26, 8), np.nan), "left") is None
+    with pytest.raises(InvalidInput, match=r"\(26, 8\)"):
+        hand_rows(rows[:25], "left")
+    bad = rows.copy()
+    bad[3, 7] = np.nan  # thumb_proximal: position finite, radius NaN
+    with pytest.raises(InvalidInput, match=r"left\.thumb_proximal: a row must be all finite"):
+        hand_rows(bad, "left")
+    bad = rows.copy()
+    bad[1, 3:7] = (0.0, 0.0, 0.0, 2.0)
+    with pytest.raises(InvalidInput, match=r"left\.wrist\.orientation: quaternion norm 2"):
+        hand_rows(bad, "left")
+    bad = rows.copy()
+    bad[0, 7] = 0.3
+    with pytest.raises(InvalidInput, match=r"left\.palm\.radius 0\.3 m is above"):
+        hand_rows(bad, "left")
+
+
+def test_a_wrist_on_the_shoulder_folds_the_arm() -> None:
+    T = head(0.0)
+    S = avatar_from_hmd(T, None, None, DIMS).skeleton.right_shoulder
+    av = avatar_from_hmd(T, None, {"wrist": (S, ID_Q, 0.02)}, DIMS)
+    assert av.right.tracked and not av.right.reachable
+    np.testing.assert_allclose(av.skeleton.right_elbow, S - DIMS.upper_arm * UP, atol=1e-12)
+    np.testing.assert_array_equal(av.shape("right_forearm").b, S)

@@ -6,7 +6,7 @@ Pure numpy (no asyncio, sockets, pydantic or protocol); time is an argument. See
 from server.avatar.arm_ik import ArmIK, two_bone_ik
 from server.avatar.body import H_REF, MARGIN, BodyDimensions
 from server.avatar.errors import AvatarError, DegenerateInput, InvalidInput
-from server.avatar.hand import HAND_JOINTS, HandJoints, bounding_capsule, hand_joints
+from server.avatar.hand import HAND_JOINTS, HandJoints, bounding_capsule, hand_joints, hand_rows
 from server.avatar.separation import (
     V_HUMAN,
     CapsuleSet,
@@ -55,6 +55,7 @@ __all__ = [
     "conservative_volume",
     "estimate_torso",
     "hand_joints",
+    "hand_rows",
     "minimum_separation",
     "pairwise_distances",
     "protective_separation_distance",

@@ -61,8 +61,42 @@ class HandJoints:
         return w if w is not None else self.get("palm")
 
 
-def hand_joints(joints: Mapping[str, JointRow] | None, side: str) -> HandJoints | None:
-    """Validate one hand's joints; None (or an empty mapping) means the hand is not tracked."""
+def hand_rows(rows: ArrayLike, side: str) -> HandJoints | None:
+    """One hand from a (26, 8) array in ``HAND_JOINTS`` order, each row px, py, pz (m), qx, qy,
+    qz, qw, radius (m) (the layout of the protocol's packed hand); a row of NaN is a joint that
+    is not tracked. Validated as one block; None when no joint is tracked."""
+    a = np.asarray(rows, dtype=np.float64)
+    if a.shape != (len(HAND_JOINTS), 8):
+        raise InvalidInput(f"{side} hand rows: expected shape (26, 8), got {a.shape}")
+    nan = np.isnan(a)
+    tracked = ~nan.all(axis=1)
+    partial = tracked & ~np.isfinite(a).all(axis=1)
+    if partial.any():
+        i = int(np.flatnonzero(partial)[0])
+        raise InvalidInput(
+            f"{side}.{HAND_JOINTS[i]}: a row must be all finite or all NaN (not tracked)", index=i
+        )
+    if not tracked.any():
+        return None
+    idx = np.flatnonzero(tracked)
+    t = a[idx]
+    norm = np.sqrt(np.einsum("ij,ij->i", t[:, 3:7], t[:, 3:7]))
+    bad = np.flatnonzero(
+        (np.abs(norm - 1.0) > chk.QUAT_TOL) | (t[:, 7] < 0.0) | (t[:, 7] > MAX_JOINT_RADIUS)
+    )
+    if bad.size:
+        i = int(idx[bad[0]])
+        _check_row(f"{side}.{HAND_JOINTS[i]}", (a[i, :3], a[i, 3:7], float(a[i, 7])))
+    return HandJoints(
+        names=tuple(HAND_JOINTS[i] for i in idx), positions=t[:, :3].copy(), radii=t[:, 7].copy()
+    )
+
+
+def hand_joints(joints: Mapping[str, JointRow] | HandJoints | None, side: str) -> HandJoints | None:
+    """Validate one hand's joints; None (or an empty mapping) means the hand is not tracked. A
+    ``HandJoints`` (from ``hand_rows``) is already validated and passes through."""
+    if isinstance(joints, HandJoints):
+        return joints
     if joints is None or len(joints) == 0:
         return None
     if not isinstance(joints, Mapping):
@@ -116,6 +150,13 @@ def bounding_capsule(positions: ArrayLike, radii: ArrayLike) -> tuple[F64, F64, 
     r = chk.finite(radii, "radii")
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] == 0 or r.shape != (p.shape[0],):
         raise InvalidInput(f"positions {p.shape} and radii {r.shape}: expected (K, 3) and (K,)")
+    if (r < 0.0).any():
+        raise InvalidInput("radii: a radius is negative", index=int(np.argmin(r)))
+    return bound_spheres(p, r)
+
+
+def bound_spheres(p: F64, r: F64) -> tuple[F64, F64, float]:
+    """``bounding_capsule`` on validated arrays: finite (K, 3) positions, (K,) radii >= 0."""
     c = p.sum(axis=0) / p.shape[0]
     if p.shape[0] == 1:
         axis = np.array([1.0, 0.0, 0.0])

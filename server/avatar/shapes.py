@@ -38,11 +38,11 @@ from server.avatar._checks import F64
 from server.avatar.arm_ik import solve as solve_arms
 from server.avatar.body import BodyDimensions
 from server.avatar.errors import InvalidInput
-from server.avatar.hand import HandJoints, JointRow, bounding_capsule, hand_joints
-from server.avatar.torso import UP_W, YAW_TAU, Torso, TorsoState, estimate_torso
+from server.avatar.hand import HandJoints, JointRow, bound_spheres, hand_joints
+from server.avatar.torso import UP_W, YAW_TAU, Torso, TorsoState, torso_of
 
 Source = Literal["measured", "ik", "estimated"]
-Joints = Mapping[str, JointRow]
+Joints = Mapping[str, JointRow] | HandJoints
 
 # elbow poles in the chest frame (x right, y up, z back): down, slightly out and back
 _POLE_RIGHT = np.array([0.3, -1.0, 0.5])
@@ -146,8 +146,9 @@ def avatar_from_hmd(
     """The avatar for one headset sample.
 
     ``T_W_head``: the head pose (OpenXR VIEW: +Y up, -Z forward); ``*_joints``: name -> (position,
-    quaternion [x, y, z, w], radius) of the tracked OpenXR joints, None when the hand is not
-    tracked; ``previous``: the last avatar (its chest yaw is filtered), ``dt`` s since it."""
+    quaternion [x, y, z, w], radius) of the tracked OpenXR joints (or a ``HandJoints`` from
+    ``hand_rows``), None when the hand is not tracked; ``previous``: the last avatar (its chest
+    yaw is filtered), ``dt`` s since it."""
     T = chk.pose(T_W_head, "T_W_head")
     left = hand_joints(left_joints, "left")
     right = hand_joints(right_joints, "right")
@@ -158,7 +159,17 @@ def avatar_from_hmd(
         state = previous.torso
     wl = None if left is None else left.wrist
     wr = None if right is None else right.wrist
-    torso = estimate_torso(T, wl, wr, dims, state, dt, up=up, tau=tau)
+    prev = None if state is None else chk.finite(state.forward, "previous.torso.forward", (3,))
+    torso = torso_of(
+        T,
+        wl,
+        wr,
+        dims,
+        prev,
+        chk.non_negative(dt, "dt"),
+        chk.unit(up, "up"),
+        chk.positive(tau, "tau"),
+    )
     u = torso.state.up
     m = dims.margin
 
@@ -268,7 +279,7 @@ def _arm_shapes(
         Shape.capsule(f"{side}_forearm", E, forearm_end, dims.forearm_radius + m, src),
     ]
     if hand is not None and any(n.endswith("_tip") for n in hand.names):
-        a, b, r = bounding_capsule(hand.positions, hand.radii)
+        a, b, r = bound_spheres(hand.positions, hand.radii)
         if _vec.norm(b - forearm_end) < _vec.norm(a - forearm_end):
             a, b = b, a  # a at the wrist's end, b toward the fingers
         shapes.append(Shape.capsule(f"{side}_hand", a, b, r + m, "measured"))
@@ -326,12 +337,24 @@ def transform(avatar: Avatar, T_target_source: ArrayLike, frame: str) -> Avatar:
     """``avatar`` expressed in ``frame``: ``T_target_source`` maps the avatar's frame to it."""
     T = chk.pose(T_target_source, "T_target_source")
     R, t = T[:3, :3], T[:3, 3]
+    n = len(avatar.shapes)
+    names = list(avatar.skeleton.__dataclass_fields__)
     sk = avatar.skeleton
+    # every point in one product: shape ends, skeleton points; then the two filter vectors
+    pts = np.stack(
+        [*(s.a for s in avatar.shapes), *(s.b for s in avatar.shapes)]
+        + [getattr(sk, k) for k in names]
+    )
+    moved = pts @ R.T + t
+    vec = np.stack([avatar.torso.forward, avatar.torso.up]) @ R.T
     return Avatar(
         frame=frame,
-        shapes=tuple(_moved(s, T) for s in avatar.shapes),
-        skeleton=Skeleton(**{k: R @ v + t for k, v in sk.points().items()}),
-        torso=TorsoState(forward=R @ avatar.torso.forward, up=R @ avatar.torso.up),
+        shapes=tuple(
+            Shape(s.name, s.kind, moved[i], moved[n + i], s.radius, s.source)
+            for i, s in enumerate(avatar.shapes)
+        ),
+        skeleton=Skeleton(**{k: moved[2 * n + j] for j, k in enumerate(names)}),
+        torso=TorsoState(forward=vec[0], up=vec[1]),
         chest_yaw_source=avatar.chest_yaw_source,
         left=avatar.left,
         right=avatar.right,

@@ -118,6 +118,21 @@ def estimate_torso(
     tau = chk.positive(tau, "tau")
     wl = None if left_wrist is None else chk.finite(left_wrist, "left_wrist", (3,))
     wr = None if right_wrist is None else chk.finite(right_wrist, "right_wrist", (3,))
+    prev = None if previous is None else chk.finite(previous.forward, "previous.forward", (3,))
+    return torso_of(T, wl, wr, dims, prev, dt, u, tau)
+
+
+def torso_of(
+    T: F64,
+    wl: F64 | None,
+    wr: F64 | None,
+    dims: BodyDimensions,
+    previous_forward: F64 | None,
+    dt: float,
+    u: F64,
+    tau: float,
+) -> Torso:
+    """``estimate_torso`` on validated input (a rigid T, finite wrists, unit ``u``)."""
     R_h, p_h = T[:3, :3], T[:3, 3]
 
     neck = p_h + R_h @ np.array([0.0, -dims.neck_down, dims.neck_back])
@@ -137,8 +152,8 @@ def estimate_torso(
                     target = target - 2.0 * float(target @ f_head) * f_head
                     behind = True
     target, clamped = _clamp(target, f_head, u)
-    if previous is not None:
-        prev = horizontal(chk.finite(previous.forward, "previous.forward", (3,)), u)
+    if previous_forward is not None:
+        prev = horizontal(previous_forward, u)
         n = _vec.norm(prev)
         if n > 1e-6:
             target, again = _clamp(smooth_yaw(prev / n, target, u, dt, tau), f_head, u)
