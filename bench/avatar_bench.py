@@ -1,8 +1,9 @@
 """Avatar benchmark: the per-sample cost of the operator's avatar and of its separation check.
 
-At the headset's rate (60 Hz) the daemon turns each sample (head pose, two hands of 26 joints)
-into the avatar (``avatar_from_hmd``, the chest-yaw filter carried over), expresses it in
-``robot_base`` (``transform``) and measures its separation from the robot's eight link capsules
+At the headset's rate (60 Hz) the daemon turns each sample (head pose, two hands of 26 joints,
+packed as on the wire: decoded and validated as one block by ``hand_rows``) into the avatar
+(``avatar_from_hmd``, the chest-yaw filter carried over), expresses it in ``robot_base``
+(``transform``) and measures its separation from the robot's eight link capsules
 (``minimum_separation``, 8 x 8 pairs). Per sample: median and p99 microseconds of each step
 and of their sum. The peer of the separation is python-fcl (``fcl.distance`` per pair, robot
 objects built once, the avatar's eight capsules rebuilt per sample since their lengths change);
@@ -15,9 +16,10 @@ synthetic hands (seeded). Robot: the iiwa's link capsules (``server.planning.rob
 joint vectors; its base 0.9 m in front of the operator.
 
 Budget: p99 of avatar + transform + separation < 1000 us per sample (the event loop's longest
-callback), timed by the thread's CPU time so that other processes on a shared machine do not
-inflate it (``--wall`` times by the wall clock; the wall-clock total is printed beside). ``ratio`` = python-fcl median / our median for the 8 x 8 separation (how many times
-faster). The last stdout line is one JSON object.
+callback), timed by the thread's CPU time so that other processes on a shared machine inflate
+it less (``--wall`` times by the wall clock; the wall-clock total is printed beside).
+``ratio`` = python-fcl median / our median for the 8 x 8 separation (how many times faster).
+The last stdout line is one JSON object.
 
     python bench/avatar_bench.py [--quick] [--wall]
 """
@@ -25,6 +27,7 @@ faster). The last stdout line is one JSON object.
 from __future__ import annotations
 
 import argparse
+import binascii
 import json
 import math
 import sys
@@ -36,13 +39,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from protocol.common import pack_hand
 from server import transforms as tf
 from server.avatar import (
     HAND_JOINTS,
     Avatar,
     BodyDimensions,
     CapsuleSet,
+    HandJoints,
     avatar_from_hmd,
+    hand_rows,
     minimum_separation,
     pairwise_distances,
     transform,
@@ -54,7 +60,8 @@ RATE = 60.0
 UP = np.array([0.0, 1.0, 0.0])
 
 
-def hand(rng: np.random.Generator, wrist: np.ndarray, along: np.ndarray) -> dict[str, Any]:
+def hand(rng: np.random.Generator, wrist: np.ndarray, along: np.ndarray) -> str:
+    """An open hand, packed as on the wire (base64 of 26 x 8 float32)."""
     f = along / np.linalg.norm(along)
     side = np.cross(f, UP)
     side /= np.linalg.norm(side)
@@ -64,11 +71,17 @@ def hand(rng: np.random.Generator, wrist: np.ndarray, along: np.ndarray) -> dict
         lateral = 0.0 if k < 2 else 0.02 * ((k - 2) // 5 - 2)
         p = wrist + axial * f + lateral * side + rng.normal(0.0, 0.002, 3)
         q = rng.normal(size=4)
-        out[name] = (p, tuple(q / np.linalg.norm(q)), 0.01)
-    return out
+        out[name] = (tuple(p), tuple(q / np.linalg.norm(q)), 0.01)
+    return pack_hand(out)
 
 
-def operator_samples(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, Any, Any]]:
+def unpacked(packed: str, side: str) -> HandJoints | None:
+    """What the hmd service would do with a packed hand: decode the block, validate it once."""
+    rows = np.frombuffer(binascii.a2b_base64(packed), dtype="<f4").reshape(len(HAND_JOINTS), 8)
+    return hand_rows(rows, side)
+
+
+def operator_samples(rng: np.random.Generator, n: int) -> list[tuple[np.ndarray, str, str]]:
     samples = []
     for i in range(n):
         t = i / RATE
@@ -160,7 +173,9 @@ def main() -> None:
         a, b, r = robots[k]
         w0 = time.perf_counter()
         t0 = now()
-        av = avatar_from_hmd(T, left, right, dims, previous, 1.0 / RATE)
+        av = avatar_from_hmd(
+            T, unpacked(left, "left"), unpacked(right, "right"), dims, previous, 1.0 / RATE
+        )
         t1 = now()
         av_base = transform(av, T_base_W, "robot_base")
         t2 = now()
