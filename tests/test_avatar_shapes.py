@@ -118,6 +118,10 @@ def test_invalid_hands_and_poses_are_refused() -> None:
         avatar_from_hmd(T, {"wrist": (w, ID_Q, 0.5)}, None, DIMS)
     with pytest.raises(InvalidInput, match=r"\(position, quaternion, radius\)"):
         avatar_from_hmd(T, {"wrist": (w, ID_Q)}, None, DIMS)  # type: ignore[dict-item]
+    with pytest.raises(InvalidInput, match="expected a mapping"):
+        avatar_from_hmd(T, [(w, ID_Q, 0.02)], None, DIMS)  # type: ignore[arg-type]
+    with pytest.raises(InvalidInput, match="not an array of numbers"):
+        avatar_from_hmd(T, {"wrist": (["a", "b", "c"], ID_Q, 0.02)}, None, DIMS)
     with pytest.raises(InvalidInput, match="T_W_head"):
         avatar_from_hmd(np.eye(3), good, None, DIMS)
     prev = avatar_from_hmd(T, good, None, DIMS, frame="W")

@@ -95,12 +95,12 @@ def hand_rows(rows: ArrayLike, side: str) -> HandJoints | None:
 def hand_joints(joints: Mapping[str, JointRow] | HandJoints | None, side: str) -> HandJoints | None:
     """Validate one hand's joints; None (or an empty mapping) means the hand is not tracked. A
     ``HandJoints`` (from ``hand_rows``) is already validated and passes through."""
-    if isinstance(joints, HandJoints):
+    if joints is None or isinstance(joints, HandJoints):
         return joints
-    if joints is None or len(joints) == 0:
-        return None
     if not isinstance(joints, Mapping):
         raise InvalidInput(f"{side} hand: expected a mapping of joint name -> row")
+    if len(joints) == 0:
+        return None
     unknown = sorted(str(k) for k in joints if k not in _KNOWN)
     if unknown:
         raise InvalidInput(f"{side} hand: not OpenXR joint names: {unknown}", count=len(unknown))

@@ -7,8 +7,9 @@ Embodiment in Consumer-Grade Virtual Reality", VRST 2018):
 2. chest yaw = the horizontal direction of h_L + h_R, h = unit vectors from the point below the
    neck at shoulder height to each wrist; hands behind the body (the sum points behind the head's
    forward) are mirrored to the front across the head's lateral plane; without both wrists, the
-   head's yaw. The result is clamped to +-80 degrees of the head's yaw and low-pass filtered
-   (``smooth_yaw``).
+   head's yaw. The result is clamped to +-80 degrees of the head's yaw (after the mirror the
+   hands alone give at most 90), low-pass filtered (``smooth_yaw``) and clamped again, so a fast
+   head turn drags the chest along.
 3. shoulder centre = neck + R_chest (0, -shoulder_drop, +shoulder_back); the shoulder joints are
    +-shoulder_width / 2 along the chest's right axis; the hip centre torso_length below.
 
