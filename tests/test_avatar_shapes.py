@@ -426,3 +426,22 @@ def test_a_wrist_on_the_shoulder_folds_the_arm() -> None:
     assert av.right.tracked and not av.right.reachable
     np.testing.assert_allclose(av.skeleton.right_elbow, S - DIMS.upper_arm * UP, atol=1e-12)
     np.testing.assert_array_equal(av.shape("right_forearm").b, S)
+
+
+def test_the_conservative_volume_is_frame_equivariant_and_errors_pickle() -> None:
+    import pickle
+
+    rng = np.random.default_rng(1426)
+    T_B_W = random_pose(rng)
+    T = head(0.4, -0.2, 0.1)
+    in_w = transform_shape(conservative_volume(T, DIMS, drift=0.1), T_B_W)
+    in_b = conservative_volume(T_B_W @ T, DIMS, up=T_B_W[:3, :3] @ UP, drift=0.1)
+    np.testing.assert_allclose(in_w.a, in_b.a, atol=1e-12)
+    np.testing.assert_allclose(in_w.b, in_b.b, atol=1e-12)
+    assert in_w.radius == in_b.radius
+    # typed errors keep their figures across a process boundary (worker pools pickle them)
+    with pytest.raises(InvalidInput) as e:
+        avatar_from_hmd(T, {"wrist": ([0.0, 1.0, 0.0], (0.0, 0.0, 0.0, 1.5), 0.02)}, None, DIMS)
+    back = pickle.loads(pickle.dumps(e.value))
+    assert type(back) is InvalidInput and str(back) == str(e.value)
+    assert back.figures == e.value.figures and back.figures["norm"] == pytest.approx(1.5)
