@@ -7,10 +7,11 @@ from __future__ import annotations
 
 from server.services.base import Service
 from server.services.execution import ExecutionService
+from server.services.foxglove import FoxgloveService
 from server.services.hmd import HmdService
 from server.services.slicer import SlicerService
 
-SERVICES: tuple[type[Service], ...] = (HmdService, ExecutionService, SlicerService)
+SERVICES: tuple[type[Service], ...] = (HmdService, ExecutionService, SlicerService, FoxgloveService)
 
 
 def service_classes() -> dict[str, type[Service]]:
