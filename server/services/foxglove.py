@@ -360,8 +360,8 @@ def target_entity(T_frame_target: ArrayLike, frame: str, unix_s: float) -> Scene
         T = tf.validate(T_frame_target, "target")
     except tf.InvalidTransform as e:
         raise SceneInputError(str(e)) from None
-    # the arrow primitive points along its pose's +x: turn x onto the target's z
-    R_arrow = T[:3, :3] @ np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]).T
+    # the arrow primitive points along its pose's +x: a rotation whose x column is the target's z
+    R_arrow = T[:3, :3] @ np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
     red = _color((1.0, 0.1, 0.1, 1.0))
     return SceneEntity(
         timestamp=stamp_of(unix_s),
@@ -435,7 +435,7 @@ class FoxgloveService(Service):
         self._subs: set[tuple[int, str]] = set()
         self._entities: dict[str, bytes] = {}  # hook entities, re-sent to new /scene subscribers
         self._mesh_task: asyncio.Task[bytes | None] | None = None
-        self._scene_task: asyncio.Task[None] | None = None
+        self._scene_tasks: set[asyncio.Task[None]] = set()
         self._tasks: list[asyncio.Task[None]] = []
         self._unsubscribe: Callable[[], None] | None = None
         self._health: dict[str, tuple[str, bool]] = {}
@@ -490,14 +490,15 @@ class FoxgloveService(Service):
         if self._unsubscribe is not None:
             self._unsubscribe()
             self._unsubscribe = None
-        tasks = [*self._tasks, *(t for t in (self._scene_task, self._mesh_task) if t is not None)]
+        tasks = [*self._tasks, *self._scene_tasks, *([self._mesh_task] if self._mesh_task else [])]
         for t in tasks:
             t.cancel()
         for t in tasks:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
         self._tasks = []
-        self._scene_task = self._mesh_task = None
+        self._scene_tasks.clear()
+        self._mesh_task = None
         if self._server is not None:
             server, self._server = self._server, None
             await asyncio.to_thread(server.stop)
@@ -534,7 +535,9 @@ class FoxgloveService(Service):
         if on:
             self._subs.add((client_id, topic))
             if topic == "/scene":
-                self._scene_task = asyncio.create_task(self._send_scene(), name="foxglove-scene")
+                t = asyncio.create_task(self._send_scene(), name="foxglove-scene")
+                self._scene_tasks.add(t)
+                t.add_done_callback(self._scene_tasks.discard)
         else:
             self._subs.discard((client_id, topic))
 
@@ -728,10 +731,11 @@ def layout() -> dict[str, Any]:
             distance=3.0, perspective=True, phi=60.0, theta_offset=45.0, fovy=45.0, near=0.01
         ),
         scene=fl.BaseRendererSceneSettings(
-            transforms=fl.BaseRendererTransforms(show_label=True, label_size=0.04, axis_size=0.08)
+            transforms=fl.BaseRendererTransforms(
+                visible=True, show_label=True, label_size=0.04, axis_size=0.08
+            )
         ),
         topics={
-            "/tf": fl.BaseRendererBaseSettings(visible=True),
             "/scene": fl.BaseRendererSceneUpdateTopicSettings(visible=True),
         },
         layers={
@@ -777,4 +781,3 @@ def layout() -> dict[str, Any]:
 
 def layout_json() -> str:
     return json.dumps(layout(), indent=2, sort_keys=True) + "\n"
-
