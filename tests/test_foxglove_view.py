@@ -352,12 +352,22 @@ async def test_a_foxglove_client_sees_frames_joints_urdf_and_health(
         msg = await c.message("/tf", where=has_clicker)
         (t,) = [t for t in msg.transforms if t.child_frame_id == "O_clicker"]
         assert t.parent_frame_id == "N"
-        truth = d.frames.get("N", "O_clicker")  # a later sample: within the tracker's noise
         r, q = t.translation, t.rotation
         T_wire = tf.from_pos_quat([r.x, r.y, r.z], [q.x, q.y, q.z, q.w])
-        assert np.allclose(T_wire[:3, 3], truth.T[:3, 3], atol=3e-3)  # m: marker noise + motion
-        assert np.allclose(T_wire[:3, :3], truth.T[:3, :3], atol=0.02)
+        # the very sample of the frame graph with that stamp (the graph keeps 2 s of history)
+        (sample,) = [
+            s
+            for s in d.frames.history("N", "O_clicker")
+            if abs(fox._unix(s.stamp) - _stamp(t.timestamp)) < 1e-6
+        ]
+        assert np.allclose(T_wire, sample.T, atol=1e-9)
         assert abs(_stamp(t.timestamp) - _unix_now()) < 5.0
+        # and the simulated truth within the tracker's noise: 0.25 mm RMS (0.5 mm when the
+        # marker is partly hidden), so 3 mm is 6 of the worse case's RMS
+        assert d.world is not None
+        truth = {(p, c): T for p, c, T in d.world.truth_edges()}[("N", "O_clicker")]
+        assert np.allclose(T_wire[:3, 3], truth[:3, 3], atol=3e-3)
+        assert np.allclose(T_wire[:3, :3], truth[:3, :3], atol=0.02)
         assert any(t.child_frame_id == "iiwa_link_0" for t in msg.transforms)
 
         js = await c.message("/joint_states")
@@ -378,6 +388,10 @@ async def test_a_foxglove_client_sees_frames_joints_urdf_and_health(
         async with asyncio.timeout(10.0):
             while not {"ndi", "iiwa"} <= seen:
                 seen.add((await c.message("/log")).name)
+        fox.health()
+        n = fox.counters["logs"]
+        fox.health()  # nothing changed since the call before: no line
+        assert fox.counters["logs"] == n
         fox.alert("warning", "tracking_deviation", "TCP 3 mm off its plan")
         line = await c.message("/log", where=lambda m: m.name == "alert")
         assert line.message == "tracking_deviation: TCP 3 mm off its plan" and line.level == 3
@@ -396,6 +410,19 @@ async def test_a_foxglove_client_sees_frames_joints_urdf_and_health(
         up = await c.message("/scene", where=lambda m: bool(m.deletions))
         assert up.deletions[0].id == "trajectory"
     assert fox.counters["errors"] == 0 and fox.status().ok
+
+
+async def test_a_port_in_use_is_a_service_fault_and_the_daemon_serves(
+    make_daemon: MakeDaemon,
+) -> None:
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        d = await make_daemon(**{"services.foxglove.enabled": True, "services.foxglove.port": port})
+        assert "foxglove" not in d.services and d.service_faults["foxglove"]
+        health = {h.name: h for h in d.service_health()}
+        assert health["foxglove"].state == "unavailable" and not health["foxglove"].ok
 
 
 async def test_a_client_with_the_old_name_only_is_refused(make_daemon: MakeDaemon) -> None:
@@ -453,6 +480,7 @@ async def test_garbage_is_refused_and_the_others_keep_streaming(make_daemon: Mak
         await good.message("/tf")
         await good.message("/tf")
         assert _service(d).counters["transforms"] > before
+        assert repr(_service(d)).startswith(f"<FoxgloveService ws://127.0.0.1:{port} SERVING")
 
 
 async def test_the_anatomy_arrives_as_one_triangle_list(make_daemon: MakeDaemon) -> None:

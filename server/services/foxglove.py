@@ -18,7 +18,8 @@ protobuf with Foxglove's own schemas:
   :meth:`~FoxgloveService.show_tcp_path`, :meth:`~FoxgloveService.show_capsules`,
   :meth:`~FoxgloveService.show_clicker_ray` and :meth:`~FoxgloveService.show_target`, for the
   pipelines that produce those data (planning, avatar, navigation);
-- ``/log`` ``foxglove.Log``: a device's health when it changes (polled once a second), each
+- ``/log`` ``foxglove.Log``: a device's health when it changes (polled once a second; every
+  device's again when a client subscribes), each
   device event (marker lost, FRI state, ...) and alerts given to :meth:`FoxgloveService.alert`.
 
 Why a triangle list and not a model file: measured on the built-in head (170k vertices, 340k
@@ -411,10 +412,14 @@ class _Listener(ServerListener):
         self._loop = loop
 
     def on_subscribe(self, client: Client, channel: ChannelView) -> None:
-        self._loop.call_soon_threadsafe(self._service._subscribed, client.id, channel.topic, True)
+        self._post(client.id, channel.topic, True)
 
     def on_unsubscribe(self, client: Client, channel: ChannelView) -> None:
-        self._loop.call_soon_threadsafe(self._service._subscribed, client.id, channel.topic, False)
+        self._post(client.id, channel.topic, False)
+
+    def _post(self, client_id: int, topic: str, on: bool) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop has closed: nothing left to tell
+            self._loop.call_soon_threadsafe(self._service._subscribed, client_id, topic, on)
 
 
 class FoxgloveService(Service):
@@ -503,6 +508,14 @@ class FoxgloveService(Service):
             server, self._server = self._server, None
             await asyncio.to_thread(server.stop)
 
+    def __repr__(self) -> str:
+        clients = len({c for c, _ in self._subs})
+        state = "SERVING" if self._server is not None else "STOPPED"
+        return (
+            f"<FoxgloveService ws://{self.config.host}:{self.port} {state} clients={clients} "
+            f"ticks={self.counters['ticks']}>"
+        )
+
     def status(self) -> ServiceStatus:
         clients = len({c for c, _ in self._subs})
         detail = (
@@ -534,6 +547,8 @@ class FoxgloveService(Service):
     def _subscribed(self, client_id: int, topic: str, on: bool) -> None:
         if on:
             self._subs.add((client_id, topic))
+            if topic == "/log":
+                self._health.clear()  # the next poll tells every device's state again
             if topic == "/scene":
                 t = asyncio.create_task(self._send_scene(), name="foxglove-scene")
                 self._scene_tasks.add(t)
@@ -597,7 +612,8 @@ class FoxgloveService(Service):
         self.counters["logs"] += 1
 
     def health(self) -> None:
-        """A ``/log`` line for each device whose state or health changed since the last call."""
+        """A ``/log`` line for each device whose state or health changed since the last call
+        (every device after a client subscribed to ``/log``)."""
         ctx = self._ctx
         assert ctx is not None
         for name, dev in ctx.devices.items():
