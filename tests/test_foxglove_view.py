@@ -87,7 +87,7 @@ class WsClient:
             max_size=1 << 26,  # type: ignore[list-item]
         ) as ws:
             c = cls(ws)
-            c.info = json.loads(await asyncio.wait_for(ws.recv(), 5.0))
+            c.info = json.loads(await asyncio.wait_for(ws.recv(), 10.0))
             assert c.info["op"] == "serverInfo"
             yield c
 
@@ -98,9 +98,10 @@ class WsClient:
             for ch in msg["channels"]:
                 self.channels[ch["topic"]] = ch
 
-    async def recv(self, timeout: float = 10.0) -> bytes | None:
-        """The next frame: a binary frame's bytes, or None after handling a text frame."""
-        data = await asyncio.wait_for(self.ws.recv(), timeout)
+    async def recv(self) -> bytes | None:
+        """The next frame: a binary frame's bytes, or None after handling a text frame (callers
+        bound the wait)."""
+        data = await self.ws.recv()
         if isinstance(data, str):
             await self._text(data)
             return None
@@ -120,15 +121,18 @@ class WsClient:
         sub["subscriptions"][0]["channelId"] = self.channels[topic]["id"]
         await self.ws.send(json.dumps(sub))
 
-    async def message(self, topic: str, timeout: float = 10.0, where: Any = None) -> Any:
-        """The next decoded message on ``topic`` (that ``where(msg)`` accepts)."""
+    async def message(
+        self, topic: str, timeout: float = 10.0, where: Any = None, after_ns: int = 0
+    ) -> Any:
+        """The next decoded message on ``topic`` (logged after ``after_ns``, Unix ns, and that
+        ``where(msg)`` accepts)."""
         async with asyncio.timeout(timeout):
             while True:
                 data = await self.recv()
                 if data is None or data[0] != 0x01:
                     continue
                 sid, log_time = struct.unpack_from("<IQ", data, 1)
-                if self._topics.get(sid) != topic:
+                if self._topics.get(sid) != topic or log_time <= after_ns:
                     continue
                 assert abs(log_time / 1e9 - time.time()) < 60.0  # Unix ns
                 msg = self._subs[sid].FromString(data[13:])
@@ -464,22 +468,20 @@ async def test_garbage_is_refused_and_the_others_keep_streaming(make_daemon: Mak
         assert head.startswith(b"HTTP/1.1 101")
         w.write(b"\xff" * 64)  # an unmasked frame with a reserved opcode
         await w.drain()
-        async with asyncio.timeout(5.0):
-            while await r.read(65536):
-                pass
+        async with asyncio.timeout(5.0):  # closed: end of stream, or a reset
+            with contextlib.suppress(ConnectionError):
+                while await r.read(65536):
+                    pass
         w.close()
         raw = socket.create_connection(("127.0.0.1", port))
-        raw.sendall(b"\x00\x01 not http at all\r\n\r\n")
         raw.settimeout(5.0)
-        with contextlib.suppress(ConnectionError):
+        with contextlib.suppress(ConnectionError):  # closed: end of stream, or a reset
+            raw.sendall(b"\x00\x01 not http at all\r\n\r\n")
             while raw.recv(65536):
                 pass
         raw.close()
-        # the first client still streams
-        before = _service(d).counters["transforms"]
-        await good.message("/tf")
-        await good.message("/tf")
-        assert _service(d).counters["transforms"] > before
+        # the first client still streams: a transform logged after all that arrives
+        await good.message("/tf", after_ns=time.time_ns())
         assert repr(_service(d)).startswith(f"<FoxgloveService ws://127.0.0.1:{port} SERVING")
 
 

@@ -532,7 +532,11 @@ class FoxgloveService(Service):
 
     # -- time ----------------------------------------------------------------------------------
     def _unix(self, stamp: float) -> float:
-        return stamp + self._unix_offset
+        """A daemon stamp as Unix time: by the daemon clock's anchor (the time base ``welcome``
+        and ``status`` give), or an offset taken at start for a plain clock."""
+        ctx = self._ctx
+        to_unix = getattr(ctx.clock, "unix_time_at", None) if ctx is not None else None
+        return float(to_unix(stamp)) if to_unix is not None else stamp + self._unix_offset
 
     def _now(self) -> float:
         ctx = self._ctx
