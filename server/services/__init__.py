@@ -8,6 +8,7 @@ from __future__ import annotations
 from server.services.base import Service
 from server.services.calibration import CalibrationService
 from server.services.execution import ExecutionService
+from server.services.foxglove import FoxgloveService
 from server.services.hmd import HmdService
 from server.services.navigation import NavigationService
 from server.services.planning import PlanningService
@@ -20,6 +21,7 @@ SERVICES: tuple[type[Service], ...] = (
     CalibrationService,
     PlanningService,
     SlicerService,
+    FoxgloveService,
 )
 
 
