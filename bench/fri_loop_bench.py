@@ -19,6 +19,7 @@ Budgets (issue 4): at 5 ms, zero missed replies and p99.9 < 1 ms; at 1 ms, p99 <
     python bench/fri_loop_bench.py --quick    # short runs, under 30 s in all
     python bench/fri_loop_bench.py --rt 0     # normal priority (fails the budget on 2 cores)
     python bench/fri_loop_bench.py --nice-worker 10   # the CPU job at a lower priority
+    python bench/fri_loop_bench.py --no-record        # without the session recording (peer)
 """
 
 from __future__ import annotations
@@ -78,6 +79,7 @@ async def _daemon_main(args: argparse.Namespace) -> None:
         "devices.iiwa.port": args.fri_port,
     }
     overrides["devices.iiwa.realtime_priority"] = args.rt or 0
+    overrides["recording.enabled"] = not args.no_record
     d = Daemon(load_config(None, overrides))
     await d.start()
     worker = mp.get_context("spawn").Process(
@@ -161,14 +163,19 @@ async def _clients(port: int, duration: float) -> dict[str, int]:
 
 # -- one run -------------------------------------------------------------------------------------
 def run_one(
-    period_ms: int, duration: float, rt: int | None, warmup: float, nice_worker: int
+    period_ms: int,
+    duration: float,
+    rt: int | None,
+    warmup: float,
+    nice_worker: int,
+    record: bool = True,
 ) -> dict[str, Any]:
     fri_port = _free_udp_port()
     py = sys.executable
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     daemon_cmd = [py, __file__, "--role", "daemon", "--fri-port", str(fri_port)]
     daemon_cmd += ["--duration", str(duration + warmup), "--nice-worker", str(nice_worker)]
-    daemon_cmd += ["--rt", str(rt or 0)]
+    daemon_cmd += ["--rt", str(rt or 0)] + ([] if record else ["--no-record"])
     daemon = subprocess.Popen(
         daemon_cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env
     )
@@ -217,6 +224,11 @@ def main() -> int:
         "(devices.iiwa.realtime_priority = 80); 0 = normal priority",
     )
     ap.add_argument("--nice-worker", type=int, default=0, help="nice value of the CPU job")
+    ap.add_argument(
+        "--no-record",
+        action="store_true",
+        help="run the daemon without its session recording (on by default, as in ramsd)",
+    )
     ap.add_argument("--role", default="bench", help=argparse.SUPPRESS)
     ap.add_argument("--fri-port", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -227,8 +239,14 @@ def main() -> int:
     warmup = 1.5 if args.quick else 3.0
     results = {}
     for period in (5, 1):
-        results[period] = run_one(period, duration, args.rt, warmup, args.nice_worker)
-    print(f"FRI reply latency, {duration:g} s per run, daemon busy (4 x 60 Hz HMD + CPU job)")
+        results[period] = run_one(
+            period, duration, args.rt, warmup, args.nice_worker, not args.no_record
+        )
+    rec = "off" if args.no_record else "on (every FRI datagram recorded)"
+    print(
+        f"FRI reply latency, {duration:g} s per run, daemon busy (4 x 60 Hz HMD + CPU job), "
+        f"recording {rec}"
+    )
     print(
         f"{'period':>7} {'replies':>8} {'missed':>7} {'late':>5} {'p50 ms':>8} "
         f"{'p99 ms':>8} {'p99.9 ms':>9} {'max ms':>8} {'HMD sent':>9}"
@@ -257,6 +275,7 @@ def main() -> int:
         "duration_s": duration,
         "rt_priority": args.rt or None,
         "nice_worker": args.nice_worker,
+        "recording": not args.no_record,
         "latency_clock": r5.get("latency_clock"),
         "p50_5ms": r5.get("p50_ms"),
         "p99_5ms": r5.get("p99_ms"),

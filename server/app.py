@@ -14,6 +14,7 @@ import logging
 from collections.abc import Awaitable, Callable, Sequence
 from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as dist_version
+from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
@@ -50,6 +51,7 @@ from server.frames import FrameError, FrameGraph
 from server.hub import Hub
 from server.lease import LeaseManager
 from server.log import RateLimitedLog, kv
+from server.recording import Recorder, json_schema_spec
 from server.routing import Request, Router, Rule
 from server.services import service_classes
 from server.services.base import Service, ServiceContext
@@ -117,6 +119,9 @@ class Daemon:
         self._ratelog = RateLimitedLog(log)
         self.port = 0
         self.store: Store | None = None
+        self.recorder: Recorder | None = None
+        self.recording_fault = ""
+        self._topic_channels: dict[str, int] = {}
         wcfg = self.config.workers
         self.pool = WorkerPool(size=wcfg.processes, max_queue=wcfg.max_queue, preload=wcfg.preload)
         self._pool_lock = asyncio.Lock()
@@ -151,6 +156,7 @@ class Daemon:
         self._started = self.clock()
         # the store first: a database it cannot use stops start-up (StoreError names the file)
         self.store = await Store.open(self.config.data_dir, now=self.clock.unix_now)
+        self._start_recording()
         await self._start_devices()
         await self._start_services()
         self._server = await asyncio.start_server(
@@ -191,6 +197,7 @@ class Daemon:
                 clock=self.clock,
                 events=self.events,
                 store=self.store,
+                recorder=self.recorder,
             )
             fault = await self._start_part("device", name, service.start(ctx), service.stop)
             if fault is None:
@@ -277,6 +284,8 @@ class Daemon:
         if self.store is not None:
             with contextlib.suppress(Exception):
                 await self.store.close()
+        if self.recorder is not None:
+            await asyncio.to_thread(self.recorder.close)
         if self._conn_tasks:
             await asyncio.wait(list(self._conn_tasks), timeout=2.0)
         for t in list(self._conn_tasks):
@@ -390,7 +399,7 @@ class Daemon:
         if isinstance(data, TopicSample):
             if not isinstance(data, spec.model):
                 raise TypeError(f"{type(data).__name__} is not a {topic!r} sample")
-            self.hub.publish(data.model_copy(update={"seq": self.hub.next_seq(topic)}))
+            self._fan_out(data.model_copy(update={"seq": self.hub.next_seq(topic)}))
             return
         body = {k: v for k, v in data.items() if k not in ("type", "seq")}
         body.setdefault("stamp", self.clock())
@@ -404,7 +413,42 @@ class Daemon:
                 error=str(e).splitlines()[0:3],
             )
             return
+        self._fan_out(msg)
+
+    def _fan_out(self, msg: TopicSample) -> None:
         self.hub.publish(msg)
+        rec = self.recorder
+        if rec is not None:
+            topic = str(getattr(msg, "type", ""))
+            key = self._topic_channels.get(topic)
+            if key is None:
+                schema = TOPICS[topic].model.model_json_schema()
+                spec = json_schema_spec(f"/topic/{topic}", TOPICS[topic].model.__name__, schema)
+                key = self._topic_channels[topic] = rec.channel(spec)
+            rec.record(key, codec.encode(msg, Encoding.json))
+
+    def _start_recording(self) -> None:
+        """Record every session (``[recording]``); a directory it cannot use is reported in
+        ``status`` and the daemon runs without recording."""
+        rc = self.config.recording
+        if not rc.enabled:
+            return
+        directory = Path(self.config.data_dir) / "recordings"
+        rec = Recorder(
+            directory,
+            max_file_bytes=int(rc.max_file_mb * 1024 * 1024),
+            max_file_age_s=rc.max_file_age_s,
+            keep_bytes=int(rc.keep_mb * 1024 * 1024),
+            flush_s=rc.flush_s,
+            queue_limit=rc.queue_limit,
+        )
+        try:
+            rec.start()
+        except OSError as e:
+            self.recording_fault = f"cannot record in {directory}: {e}"
+            log.error("recording off", **kv(reason=self.recording_fault))
+            return
+        self.recorder = rec
 
     def topic_available(self, name: str) -> bool:
         return not TOPICS[name].simulated_only or self.simulated
@@ -499,7 +543,29 @@ class Daemon:
                     counters={"writes": int(db["writes"])},
                 )
             )
+        out.append(self._recording_health())
         return out
+
+    def _recording_health(self) -> ServiceHealth:
+        rec = self.recorder
+        if rec is None:
+            off = self.recording_fault or "off ([recording] enabled = false)"
+            return ServiceHealth(
+                name="recording", state="off", ok=not self.recording_fault, detail=off
+            )
+        st = rec.stats
+        return ServiceHealth(
+            name="recording",
+            state="recording" if st.errors == 0 else "failing",
+            ok=st.errors == 0,
+            detail=st.current or str(rec.directory),
+            counters={
+                "recorded": st.recorded,
+                "dropped": st.dropped,
+                "files": st.files,
+                "errors": st.errors,
+            },
+        )
 
     def clock_anchor(self) -> dict[str, float]:
         """The daemon's clock and Unix time at one instant (``welcome`` and ``status``)."""

@@ -96,6 +96,21 @@ class WorkersConfig(Strict):
     )
 
 
+class RecordingConfig(Strict):
+    """``[recording]``: every session to MCAP files in ``DATA_DIR/recordings`` (on by default)."""
+
+    enabled: bool = Field(default=True, description="record every session")
+    max_file_mb: float = Field(default=256.0, gt=0.0, le=65536.0, description="then a new file")
+    max_file_age_s: float = Field(default=3600.0, gt=0.0, le=86400.0, description="then a new file")
+    keep_mb: float = Field(
+        default=4096.0, gt=0.0, le=1048576.0, description="the oldest files go beyond this total"
+    )
+    flush_s: float = Field(
+        default=1.0, gt=0.0, le=60.0, description="at most this much is lost if ramsd is killed"
+    )
+    queue_limit: int = Field(default=100_000, ge=100, le=10_000_000)
+
+
 class LoggingConfig(Strict):
     level: Literal["debug", "info", "warning", "error"] = "info"
     format: Literal["text", "json"] = "text"
@@ -121,6 +136,7 @@ class DaemonConfig(Strict):
     devices: DevicesConfig = Field(default_factory=DevicesConfig)
     services: ServicesConfig = Field(default_factory=ServicesConfig)
     workers: WorkersConfig = Field(default_factory=WorkersConfig)
+    recording: RecordingConfig = Field(default_factory=RecordingConfig)
     data_dir: str = Field(
         default_factory=lambda: str(default_data_dir()),
         description="absolute: $XDG_DATA_HOME/ramsd, else ~/.local/share/ramsd",

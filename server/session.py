@@ -43,6 +43,7 @@ from protocol.version import VERSION, negotiate
 from server.clock import ClockError, ClockSync
 from server.hub import Outbox, Subscription
 from server.log import kv
+from server.recording import ChannelSpec, Recorder
 from server.routing import Request, Route, Rule
 
 if TYPE_CHECKING:
@@ -90,6 +91,7 @@ class ClientSession:
         self._probes: dict[int, float] = {}  # probe number -> daemon time it was sent
         self._probe_count = 0
         self.bad_time_replies = 0
+        self._rec: tuple[Recorder, int, int] | None = None  # recorder, in and out channel keys
         self._builtins: dict[str, Callable[[Any], None]] = {
             "ping": self._on_ping,
             "subscribe": self._subscribe,
@@ -206,6 +208,9 @@ class ClientSession:
             ],
             **self.daemon.clock_anchor(),
         )
+        self._start_recording()
+        if self._rec is not None:  # recorded in the session's encoding, like the rest
+            self._record_out(codec.encode_frame(welcome, self.encoding))
         self.writer.write(codec.encode_frame(welcome, Encoding.json))
         await self.writer.drain()
         log.info(
@@ -248,6 +253,8 @@ class ClientSession:
                 return
             if not payload:
                 continue  # keepalive
+            if self._rec is not None:
+                self._rec[0].record(self._rec[1], payload)
             what = "decoding a request"
             try:
                 msg = codec.decode_client(payload, self.encoding)
@@ -385,8 +392,42 @@ class ClientSession:
     # -- sending -------------------------------------------------------------------------------
     def send(self, msg: BaseModel) -> None:
         """Queue a reliable message (reply, alert, error)."""
-        if not self.outbox.put_reliable(codec.encode_frame(msg, self.encoding)):
+        data = codec.encode_frame(msg, self.encoding)
+        self._record_out(data)
+        if not self.outbox.put_reliable(data):
             self._abort("slow_consumer: reliable queue overflow")
+
+    # -- recording -----------------------------------------------------------------------------
+    def _start_recording(self) -> None:
+        """Channels ``/session/ID/in`` and ``/out`` (the hello, with its token, is not recorded:
+        its fields are the channels' metadata)."""
+        rec = self.daemon.recorder
+        if rec is None:
+            return
+        meta = {
+            "session_id": self.session_id,
+            "client": self.client,
+            "role": self.role.value,
+            "address": self.address,
+            "version": f"1.{self.minor}",
+            "encoding": self.encoding.value,
+        }
+        keys = [
+            rec.channel(
+                ChannelSpec(
+                    f"/session/{self.session_id}/{way}",
+                    self.encoding.value,
+                    metadata=tuple(sorted(meta.items())),
+                )
+            )
+            for way in ("in", "out")
+        ]
+        self._rec = (rec, keys[0], keys[1])
+
+    def _record_out(self, framed: bytes) -> None:
+        if self._rec is not None:
+            rec, _, out = self._rec
+            rec.record(out, framed[4:])
 
     # -- dispatch ------------------------------------------------------------------------------
     def _dispatch(self, msg: BaseModel) -> None:

@@ -46,8 +46,10 @@ class ClickerListener:
         *,
         clock: Callable[[], float] = time.monotonic,
         log: logging.Logger | None = None,
+        tap: Callable[[bytes], None] | None = None,
     ) -> None:
         self.receiver = receiver
+        self.tap = tap  # sees every datagram as it arrived, before validation (recording)
         self.events = events
         self._on_event = on_event
         self._clock = clock
@@ -99,6 +101,8 @@ class ClickerListener:
     def feed(self, data: bytes, addr: object = None) -> None:
         """One datagram from the socket (also callable directly, e.g. by a test)."""
         now = self._clock()
+        if self.tap is not None:
+            self.tap(data)
         result = self.receiver.receive(data, now, addr)
         if isinstance(result, Drop):
             return

@@ -53,8 +53,10 @@ class FriClientDriver:
         clock: Callable[[], float] = time.monotonic,
         on_event: Callable[[Event], None] | None = None,
         on_cycle: Callable[[FriSession], None] | None = None,
+        tap: Callable[[int, bytes], None] | None = None,
     ) -> None:
         self.session = session
+        self.tap = tap  # (0 received / 1 sent, datagram), called after the reply went out
         self.bind = bind
         self.controller = controller
         self.clock = clock
@@ -113,6 +115,10 @@ class FriClientDriver:
             dest = self.peer if self.controller is None else (self.controller[0], addr[1])
             for payload in out:
                 self._transport.sendto(payload, dest)
+        if self.tap is not None:  # after the reply: recording never delays it
+            self.tap(0, data)
+            for payload in out:
+                self.tap(1, payload)
         if self.on_cycle is not None:
             self.on_cycle(s)
         self._dispatch()

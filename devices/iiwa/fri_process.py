@@ -45,6 +45,7 @@ from typing import Any, Literal
 import numpy as np
 
 from devices.iiwa import shared_state as ss
+from devices.iiwa.datagram_tap import TapReader, TapWriter
 from devices.iiwa.driver import FriClientDriver
 from devices.iiwa.errors import (
     ERROR_KINDS,
@@ -206,7 +207,9 @@ def _apply_os_tuning(cfg: FriProcessConfig) -> list[str]:
     return notes
 
 
-def _child_main(cfg: FriProcessConfig, conn: Connection, shm_name: str) -> None:
+def _child_main(
+    cfg: FriProcessConfig, conn: Connection, shm_name: str, tap_conn: Connection | None = None
+) -> None:
     # Ctrl-C in a terminal reaches the whole process group: the parent decides when we stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     out: queue.SimpleQueue[Any] = queue.SimpleQueue()
@@ -235,8 +238,9 @@ def _child_main(cfg: FriProcessConfig, conn: Connection, shm_name: str) -> None:
     except ImportError:  # pragma: no cover - uvloop is a dependency on Linux
         runner = asyncio.run
     shm = ss.SharedState.attach(shm_name)
+    tap = None if tap_conn is None else TapWriter(os.dup(tap_conn.fileno()))
     try:
-        runner(FriChild(cfg, conn, shm, out).run())
+        runner(FriChild(cfg, conn, shm, out, tap).run())
     finally:
         out.put(None)
         t.join(2.0)
@@ -270,6 +274,7 @@ class FriChild:
         conn: Connection,
         shm: ss.SharedState,
         out: queue.SimpleQueue[Any],
+        tap: TapWriter | None = None,
     ) -> None:
         self.cfg = cfg
         self.conn = conn
@@ -307,6 +312,7 @@ class FriChild:
             controller=controller,
             on_event=self.on_event,
             on_cycle=self.on_cycle,
+            tap=None if tap is None else tap.write,
         )
         self.clock = time.monotonic
         self._reported = (self.follower.state, self.follower.fault)
@@ -498,9 +504,12 @@ class FriClientProcess:
         self,
         config: FriProcessConfig,
         on_event: Callable[[ProcessEvent], None] | None = None,
+        record: bool = False,
     ) -> None:
         self.config = config
         self.on_event = on_event
+        self.record = record  # hand every datagram to ``recorded()`` (see datagram_tap)
+        self._tap: TapReader | None = None
         self.address: tuple[str, int] | None = None
         self.events_received = 0
         self.late_replies = 0  # replies nobody waited for any more (dropped)
@@ -529,14 +538,21 @@ class FriClientProcess:
         self._conn = parent
         self._loop = loop = asyncio.get_running_loop()
         self._ready = loop.create_future()
+        tap_child = None
+        if self.record:
+            tap_parent, tap_child = ctx.Pipe(duplex=False)
+            self._tap = TapReader(os.dup(tap_parent.fileno()))
+            tap_parent.close()
         self._proc = ctx.Process(
             target=_child_main,
-            args=(self.config, child, self._shm.name),
+            args=(self.config, child, self._shm.name, tap_child),
             name="ramsd-fri",
             daemon=True,
         )
         self._proc.start()
         child.close()
+        if tap_child is not None:
+            tap_child.close()
         start_pipe_reader(parent, loop, self._handle, self._on_eof, "fri-events-reader")
         try:
             self.address = await asyncio.wait_for(self._ready, timeout)
@@ -664,6 +680,11 @@ class FriClientProcess:
     def state(self) -> ss.StateSnapshot | None:
         return None if self._shm is None else self._shm.read()
 
+    def recorded(self) -> list[tuple[int, int, bytes]]:
+        """The datagrams the FRI process handed over since the last call: (0 received / 1 sent,
+        Unix ns, bytes). Never waits; empty unless started with ``record``."""
+        return [] if self._tap is None else list(self._tap.read())
+
     async def stop(self, timeout: float = 5.0) -> None:
         if self._conn is not None:
             with contextlib.suppress(OSError, ValueError):
@@ -681,3 +702,6 @@ class FriClientProcess:
         if self._shm is not None:
             self._shm.close()
             self._shm = None
+        if self._tap is not None:
+            self._tap.close()
+            self._tap = None

@@ -85,6 +85,9 @@ class DeviceContext:
     """Typed device events (``server.events``) for the pipelines: emit, never subscribe here."""
     store: Any = None
     """The daemon's :class:`~server.store.Store` (persisted device state, e.g. clicker seqs)."""
+    recorder: Any = None
+    """The daemon's :class:`~server.recording.Recorder`, or None: adapters record the raw device
+    streams there (``server.recording.tap``)."""
 
 
 class DeviceService(abc.ABC):

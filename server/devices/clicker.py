@@ -50,6 +50,7 @@ from devices.clicker.simulator import run_simulator
 from protocol import clicker as wire
 from server import events
 from server.devices.base import DeviceContext, DeviceService, DeviceStatus, RateMeter
+from server.recording import tap
 
 TOPIC = "clicker"
 PERSIST_PERIOD_S = 1.0
@@ -214,7 +215,15 @@ class ClickerService(DeviceService):
         )
         await self._restore(receiver, [d.id for d in cfg.devices])
         events = ClickerEvents(cfg.event_config())
-        listener = ClickerListener(receiver, events, self._on_event, clock=ctx.clock, log=ctx.log)
+        meta = {"sim_key_hex": sim_key.hex()} if sim_key is not None else {}  # replays need it
+        listener = ClickerListener(
+            receiver,
+            events,
+            self._on_event,
+            clock=ctx.clock,
+            log=ctx.log,
+            tap=tap(ctx.recorder, "/device/clicker/rx", **meta),
+        )
         host = cfg.bind_host()
         try:
             addr = await self._bind(listener, host, ctx.log)

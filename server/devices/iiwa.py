@@ -78,6 +78,7 @@ from devices.iiwa.trajectory import JointTrajectory
 from server import events
 from server import transforms as tf
 from server.devices.base import DeviceContext, DeviceService, DeviceStatus
+from server.recording import Tap, tap
 
 __all__ = [
     "Config",
@@ -225,6 +226,7 @@ class IiwaService(DeviceService):
         self.proc: FriClientProcess | None = None
         self.sim_server: Any = None  # devices.iiwa.sim_server.SimulatorServer in simulated mode
         self._ctx: DeviceContext | None = None
+        self._taps: tuple[Tap | None, Tap | None] = (None, None)
         self._task: asyncio.Task[None] | None = None
         self._stopping = False
         self._fk: Any = None
@@ -272,7 +274,8 @@ class IiwaService(DeviceService):
             realtime_priority=c.realtime_priority or None,
             cpu=c.cpu,
         )
-        self.proc = FriClientProcess(pcfg, on_event=self._on_event)
+        self._taps = (tap(ctx.recorder, "/device/iiwa/rx"), tap(ctx.recorder, "/device/iiwa/tx"))
+        self.proc = FriClientProcess(pcfg, on_event=self._on_event, record=ctx.recorder is not None)
         await self.proc.start()
         assert self.proc.address is not None
         if simulated:
@@ -385,6 +388,15 @@ class IiwaService(DeviceService):
         return self._ctx.clock() if self._ctx is not None else time.monotonic()
 
     # -- state -----------------------------------------------------------------------------
+    def _record_datagrams(self, proc: FriClientProcess) -> None:
+        """The FRI datagrams the process handed over (``/device/iiwa/rx`` and ``tx``)."""
+        rx, tx = self._taps
+        ctx = self._ctx
+        if rx is None or tx is None or ctx is None:
+            return
+        for direction, unix_ns, data in proc.recorded():
+            (rx if direction == 0 else tx)(data, unix_ns)
+
     async def _loop(self) -> None:
         period = 1.0 / self.config.publish_hz
         while True:
@@ -401,6 +413,8 @@ class IiwaService(DeviceService):
         now = ctx.clock()
         if self.motion_authorised(now):
             proc.beat()
+        if proc.record:
+            self._record_datagrams(proc)
         if not proc.alive:
             self._state, self._ok = "fault", False
             self._detail = "the FRI process ended; restart the daemon"

@@ -16,6 +16,7 @@ Every loss and recovery of an edge goes through ``_marker_changed`` (one call pe
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -29,6 +30,7 @@ from devices.ndi.simulator import SimConfig, ToolTruth, TrackerCore
 from devices.ndi.transport import ByteStream, NdiTransportError, SerialStream, TcpStream
 from server.devices.base import DeviceContext, DeviceService, DeviceStatus
 from server.events import MarkerFound, MarkerLost
+from server.recording import tap
 
 Role = Literal["patient", "clicker", "tool", "hmd", "reference"]
 ROLE_FRAME: dict[str, str] = {
@@ -202,7 +204,7 @@ class NdiService(DeviceService):
         self.ctx = ctx
         cfg = self.config
         tools = [ToolConfig(t.name, romlib.load_rom(t.rom_path()), _priority(t)) for t in cfg.tools]
-        opener = self._opener(ctx, tools)
+        opener = _recorded(self._opener(ctx, tools), ctx.recorder)
         opts = DriverOptions(
             rate_hz=cfg.rate_hz,
             use_bx=cfg.use_bx,
@@ -426,3 +428,53 @@ class NdiService(DeviceService):
             detail=detail,
             counters=counters,
         )
+
+
+class _TappedStream:
+    """A byte stream whose reads, writes and breaks are also recorded (``/device/ndi/...``)."""
+
+    def __init__(self, inner: ByteStream, taps: tuple[Callable[[bytes], None], ...]) -> None:
+        self._inner = inner
+        self._rx, self._tx, self._break = taps
+        self.supports_break = inner.supports_break
+        self.host_bauds = inner.host_bauds
+
+    def __repr__(self) -> str:
+        return repr(self._inner)
+
+    async def read(self, max_bytes: int, timeout: float | None = None) -> bytes:
+        data = await self._inner.read(max_bytes, timeout)
+        if data:
+            self._rx(data)
+        return data
+
+    async def write(self, data: bytes) -> None:
+        self._tx(data)
+        await self._inner.write(data)
+
+    async def send_break(self) -> None:
+        self._break(b"")  # ``/device/ndi/break``: a serial break (the tracker resets)
+        await self._inner.send_break()
+
+    async def flush_input(self) -> None:
+        await self._inner.flush_input()
+
+    async def set_baud(self, baud: int, rtscts: bool = False) -> None:
+        await self._inner.set_baud(baud, rtscts)
+
+    async def aclose(self) -> None:
+        await self._inner.aclose()
+
+
+def _recorded(
+    opener: Callable[[], Awaitable[ByteStream]], recorder: Any
+) -> Callable[[], Awaitable[ByteStream]]:
+    """``opener`` whose streams are recorded, when the daemon records."""
+    taps = tuple(tap(recorder, f"/device/ndi/{way}") for way in ("rx", "tx", "break"))
+    if recorder is None:
+        return opener
+
+    async def open_recorded() -> ByteStream:
+        return _TappedStream(await opener(), taps)  # type: ignore[arg-type]
+
+    return open_recorded
