@@ -33,6 +33,8 @@ class ErrorCode(StrEnum):
     # 1.9: a calibration's samples cannot fix the result (too few, collinear, no rotation, all
     # outside the time tolerance); the message carries the figures that made it fail
     degenerate_input = "degenerate_input"
+    # 1.11: a workflow request the current step does not allow (the message says what to do)
+    wrong_step = "wrong_step"
 
 
 class ProtocolError(Exception):

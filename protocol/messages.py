@@ -63,6 +63,15 @@ from protocol.topics import (
     TargetMessage,
     TopicName,
     TrackingMessage,
+    WorkflowMessage,
+)
+from protocol.workflow import (
+    GetWorkflow,
+    WorkflowAbort,
+    WorkflowAdvance,
+    WorkflowBack,
+    WorkflowStart,
+    WorkflowState,
 )
 
 
@@ -269,6 +278,11 @@ ClientMessage = Annotated[
     | CalibrationFinish
     | CalibrationCancel
     | HmdMarker
+    | WorkflowStart
+    | WorkflowAdvance
+    | WorkflowBack
+    | WorkflowAbort
+    | GetWorkflow
     | Bye,
     Field(discriminator="type"),
 ]
@@ -293,6 +307,7 @@ ServerMessage = Annotated[
     | PlanCancelled
     | CalibrationState
     | CalibrationResult
+    | WorkflowState
     | Bye
     | StatusMessage
     | FramesMessage
@@ -305,7 +320,8 @@ ServerMessage = Annotated[
     | TargetMessage
     | InstrumentPreviewMessage
     | PlanningMessage
-    | CalibrationMessage,
+    | CalibrationMessage
+    | WorkflowMessage,
     Field(discriminator="type"),
 ]
 

@@ -304,6 +304,72 @@ class CalibrationMessage(TopicSample):
     session_id: str | None = Field(default=None, description="the session driving the run")
 
 
+# -- workflow (1.11): a procedure's steps -------------------------------------------------------
+WorkflowProcedure = Literal["tms", "femoroplasty"]
+WorkflowStep = Literal[
+    "hmd_calibration",
+    "clicker_calibration",
+    "patient_registration",
+    "robot_registration",
+    "target",
+    "instrument_preview",
+    "plan",
+    "trajectory_preview",
+    "confirm",
+    "execute",
+    "done",
+    "aborted",
+]
+WorkflowStepState = Literal["waiting", "ready", "running", "done", "aborted"]
+
+
+class Actor(WireModel):
+    session_id: str = Field(default="", description="empty: the daemon itself")
+    client: str = ""
+
+
+class StepResult(WireModel):
+    """What completed a step, or what the current step has so far."""
+
+    step: WorkflowStep
+    how: Literal["run", "stored", "accepted", "observed", "restored"]
+    record: Int | None = Field(default=None, description="the store's row of a calibration")
+    plan_id: str | None = None
+    detail: str = ""
+    figures: dict[str, Float] = Field(
+        default_factory=dict, description="e.g. translation_mm, rotation_deg, fre_mm"
+    )
+    by: Actor = Field(default_factory=Actor)
+
+
+class WorkflowStatus(WireModel):
+    """A procedure's workflow: where it is, what to do next, what is done."""
+
+    workflow: Int = Field(ge=0, description="the procedure run's number (0: none yet)")
+    procedure: WorkflowProcedure | None = None
+    step: WorkflowStep | None = Field(default=None, description="null: no workflow was started")
+    state: WorkflowStepState | None = None
+    next: str = Field(default="", description="what the operator should do next")
+    allowed: list[Literal["advance", "back", "abort"]] = Field(
+        default_factory=list, description="the operator actions this step has"
+    )
+    steps: list[WorkflowStep] = Field(default_factory=list, description="all steps, in order")
+    completed: list[StepResult] = Field(default_factory=list, description="in step order")
+    current: StepResult | None = Field(default=None, description="the current step's result")
+    plan_id: str | None = Field(default=None, description="the placement plan followed")
+    started_by: Actor | None = None
+    last_by: Actor | None = Field(default=None, description="who caused the last change")
+    event: str = Field(default="", description="what caused the last change")
+    detail: str = Field(default="", description="the last change in words")
+
+
+class WorkflowMessage(TopicSample):
+    """The ``workflow`` topic (reliable): every change of step, and its results."""
+
+    type: Literal["workflow"] = "workflow"
+    status: WorkflowStatus
+
+
 @dataclass(frozen=True)
 class Topic:
     name: str
@@ -347,6 +413,7 @@ TOPICS: dict[str, Topic] = {
         ),
         Topic("planning", PlanningMessage, "reliable", 8, description="planning jobs"),
         Topic("calibration", CalibrationMessage, "reliable", 9, description="calibration runs"),
+        Topic("workflow", WorkflowMessage, "reliable", 11, description="procedure workflow steps"),
     )
 }
 
@@ -363,6 +430,7 @@ TopicName = Literal[
     "instrument_preview",
     "planning",
     "calibration",
+    "workflow",
 ]
 
 __all__ = [
@@ -382,4 +450,5 @@ __all__ = [
     "TopicName",
     "TrackingMessage",
     "Vec3",
+    "WorkflowMessage",
 ]

@@ -23,6 +23,8 @@ FAMILIES: dict[int, str] = {
     "on the bulk lane, sim_clicker)",
     8: "planning (plan_request, trajectory_preview, edit_waypoint, cancel_plan, planning topic)",
     9: "calibration (calibration_start/sample/finish/cancel, hmd_marker, calibration topic)",
+    11: "workflow (workflow_start/advance/back/abort, get_workflow, workflow_state, workflow "
+    "topic, error code wrong_step)",
 }
 MINOR = max(FAMILIES)
 PACKED_HANDS_MINOR = 6  # from 1.6, hands may be sent packed (and are forwarded as they came)

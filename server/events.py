@@ -146,6 +146,76 @@ class FriProcessExited(FriEvent):
     explanation: str
 
 
+# -- pipelines: the moments other services (the workflow) follow ------------------------------
+@dataclass(frozen=True)
+class PipelineEvent(DeviceEvent):
+    """A pipeline service's result, emitted once when it happens."""
+
+    @property
+    def source(self) -> str:
+        return "service"
+
+
+@dataclass(frozen=True)
+class CalibrationStored(PipelineEvent):
+    """A calibration run's result was stored and applied (``procedure``: hmd, pivot, patient,
+    robot); ``record`` is its row in the store."""
+
+    procedure: str
+    record: int
+    run: int
+    session: str
+    client: str
+    translation_mm: float = 0.0
+    rotation_deg: float = 0.0
+    figures: tuple[tuple[str, float], ...] = ()
+
+
+@dataclass(frozen=True)
+class TargetSet(PipelineEvent):
+    """The navigation target changed: ``available`` when it has an instrument pose (else
+    ``reason`` says why not, or the target was cleared: ``point`` is None)."""
+
+    available: bool
+    point: tuple[float, float, float] | None = None  # MRI, metres
+    name: str = ""
+    how: str = ""  # ray, nudge, named, landmark, mri
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class PreviewReady(PipelineEvent):
+    """A plan became the latest preview (``kind``: placement, joint_move)."""
+
+    plan_id: str
+    kind: str
+    session: str
+    client: str
+    duration_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class ExecutionConfirmed(PipelineEvent):
+    """The lease holder confirmed ``plan_id`` and the robot started it."""
+
+    plan_id: str
+    kind: str
+    session: str
+    client: str
+
+
+@dataclass(frozen=True)
+class ExecutionEnded(PipelineEvent):
+    """A plan ended without moving further: ``state`` done, stopped, faulted, or refused (it
+    failed re-validation at its confirm)."""
+
+    plan_id: str
+    kind: str
+    state: str
+    code: str = ""
+    message: str = ""
+
+
 E = TypeVar("E", bound=DeviceEvent)
 Handler = Callable[[Any], None]
 

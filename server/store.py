@@ -104,6 +104,18 @@ MIGRATIONS: tuple[str, ...] = (
         updated REAL NOT NULL
     );
     """,
+    # 2: procedure workflows, one row per change of step (the newest row of a workflow is its state)
+    """
+    CREATE TABLE workflow_states (
+        id INTEGER PRIMARY KEY,
+        workflow INTEGER NOT NULL,
+        procedure TEXT NOT NULL,
+        step TEXT NOT NULL,
+        data TEXT NOT NULL,
+        created REAL NOT NULL
+    );
+    CREATE INDEX workflow_states_by_workflow ON workflow_states (workflow, id);
+    """,
 )
 SCHEMA_VERSION = len(MIGRATIONS)
 
@@ -136,6 +148,18 @@ class Execution:
     data: dict[str, Any]
     meta: dict[str, Any]
     created: float
+
+
+@dataclass(frozen=True)
+class WorkflowState:
+    """One stored state of a procedure's workflow (``workflow`` numbers the procedure run)."""
+
+    id: int
+    workflow: int
+    procedure: str
+    step: str
+    data: dict[str, Any]
+    created: float  # Unix seconds
 
 
 @dataclass(frozen=True)
@@ -376,6 +400,14 @@ class Store:
     async def latest_registration(self, kind: str) -> Record | None:
         return await self._call(self._latest_record, "registrations", kind)
 
+    async def get_calibration(self, id: int) -> Record | None:
+        """The calibration with this row id."""
+        return await self._call(self._get_record, "calibrations", int(id))
+
+    async def get_registration(self, id: int) -> Record | None:
+        """The registration with this row id."""
+        return await self._call(self._get_record, "registrations", int(id))
+
     def _put_plan(self, kind: str, ref: str, data: Any, meta: Any) -> int:
         if not isinstance(ref, str):
             raise ValueError(f"ref must be a string, got {ref!r}")
@@ -445,6 +477,44 @@ class Store:
 
     async def executions(self, plan_id: int) -> list[Execution]:
         return await self._call(self._executions, plan_id)
+
+    # -- workflows ---------------------------------------------------------------------------
+    def _put_workflow_state(self, workflow: int, procedure: str, step: str, data: Any) -> int:
+        if isinstance(workflow, bool) or not isinstance(workflow, int) or workflow < 1:
+            raise ValueError(f"workflow must be an int >= 1, got {workflow!r}")
+        row = (
+            workflow,
+            _check_text(procedure, "procedure"),
+            _check_text(step, "step"),
+            _dumps(data, "data"),
+            self._now(),
+        )
+        return self._write(
+            "INSERT INTO workflow_states (workflow, procedure, step, data, created) "
+            "VALUES (?, ?, ?, ?, ?)",
+            row,
+        )
+
+    async def put_workflow_state(
+        self, workflow: int, procedure: str, step: str, data: Mapping[str, Any]
+    ) -> int:
+        """Append the state of workflow number ``workflow``; return its row id."""
+        return await self._call(self._put_workflow_state, workflow, procedure, step, data)
+
+    def _latest_workflow_state(self) -> WorkflowState | None:
+        rows = self._read(
+            "SELECT id, workflow, procedure, step, data, created FROM workflow_states "
+            "ORDER BY id DESC LIMIT 1",
+            (),
+        )
+        if not rows:
+            return None
+        r = rows[0]
+        return WorkflowState(r[0], r[1], r[2], r[3], json.loads(r[4]), r[5])
+
+    async def latest_workflow_state(self) -> WorkflowState | None:
+        """The newest stored workflow state (of the newest workflow), or None."""
+        return await self._call(self._latest_workflow_state)
 
     # -- audit -------------------------------------------------------------------------------
     def _append_audit(

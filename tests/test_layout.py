@@ -32,6 +32,7 @@ PURE_PIPELINES = (
     "server/planning",
     "server/avatar",
     "server/execution",
+    "server/workflow",
 )
 PURE_FORBIDDEN_TOP = {"asyncio", "socket", "pydantic", "uvloop", "protocol"}
 PURE_FORBIDDEN_MODULES = {"server.app", "server.session"}

@@ -13,6 +13,7 @@ from server.services.hmd import HmdService
 from server.services.navigation import NavigationService
 from server.services.planning import PlanningService
 from server.services.slicer import SlicerService
+from server.services.workflow import WorkflowService
 
 SERVICES: tuple[type[Service], ...] = (
     HmdService,
@@ -20,6 +21,7 @@ SERVICES: tuple[type[Service], ...] = (
     NavigationService,
     CalibrationService,
     PlanningService,
+    WorkflowService,
     SlicerService,
     FoxgloveService,
 )

@@ -70,6 +70,7 @@ from server.calibration import (
     world_from_tracker,
 )
 from server.calibration.surface import Surface
+from server.events import CalibrationStored
 from server.frames import FrameError
 from server.routing import Request, Rule
 from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
@@ -682,6 +683,20 @@ class CalibrationService(Service):
         run.state, run.reason = "done", ""
         self.counters["results"] += 1
         self._publish(run, result)
+        assert self._ctx is not None
+        self._ctx.events.emit(
+            CalibrationStored(
+                self._ctx.clock(),
+                procedure=run.procedure,
+                record=result.record,
+                run=run.number,
+                session=req.session.session_id,
+                client=req.session.client,
+                translation_mm=result.translation_mm,
+                rotation_deg=result.rotation_deg,
+                figures=tuple(sorted(result.figures.items())),
+            )
+        )
         await self._audit(req, run, "ok", f"record {result.record}")
         return CalibrationResult(reply_to=req.id, **result.model_dump())
 

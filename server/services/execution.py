@@ -42,7 +42,13 @@ from protocol.execution import (
     Waypoint,
 )
 from protocol.topics import ExecutionMessage
-from server.events import DeviceEvent, MarkerLost
+from server.events import (
+    DeviceEvent,
+    ExecutionConfirmed,
+    ExecutionEnded,
+    MarkerLost,
+    PreviewReady,
+)
 from server.execution import (
     AuditRecord,
     Confirmed,
@@ -303,6 +309,22 @@ class ExecutionService(Service):
             ctx.log.warning("execution %s: %s (%s)", how, reason.message, plan_id)
         self._flush_audit()
         self._publish_progress(plan_id, now, reason)
+        self._emit_ended(plan_id, reason)
+
+    def _emit_ended(self, plan_id: str, reason: Reason | None) -> None:
+        """Tell the bus a plan ended (done, stopped, faulted, refused): once per end."""
+        assert self._ctx is not None
+        st = self.lifecycle.status(plan_id)
+        self._ctx.events.emit(
+            ExecutionEnded(
+                self._ctx.clock(),
+                plan_id=plan_id,
+                kind=st.kind,
+                state=st.state.value,
+                code="" if reason is None else reason.code,
+                message="" if reason is None else reason.message,
+            )
+        )
 
     # -- requests ------------------------------------------------------------------------------
     def _require_robot(self) -> IiwaService:
@@ -367,6 +389,16 @@ class ExecutionService(Service):
         self._revalidate = {plan.plan_id: revalidate} if revalidate is not None else {}
         self._flush_audit()
         self._publish_progress(plan.plan_id, now)
+        self._ctx.events.emit(
+            PreviewReady(
+                now,
+                plan_id=plan.plan_id,
+                kind=plan.kind,
+                session=session_id,
+                client=client,
+                duration_s=float(plan.trajectory.duration),
+            )
+        )
 
     def plan_state(self, plan_id: str) -> PlanState | None:
         try:
@@ -420,7 +452,10 @@ class ExecutionService(Service):
         )
         self._flush_audit()
         if not isinstance(result, Confirmed):
-            self._publish_progress(msg.plan_id, now, Reason(result.code.value, result.message))
+            why = Reason(result.code.value, result.message)
+            self._publish_progress(msg.plan_id, now, why)
+            if self.plan_state(msg.plan_id) is PlanState.REFUSED:  # failed re-validation
+                self._emit_ended(msg.plan_id, why)
             raise ProtocolError(ErrorCode.refused, f"{result.code.value}: {result.message}")
         plan = self.lifecycle.plan(msg.plan_id)
         self._step()  # the supervisor now sees the confirmed execution: Allow, heartbeat on
@@ -431,23 +466,38 @@ class ExecutionService(Service):
             self.lifecycle.fault(msg.plan_id, ctx.clock(), reason)
             self._flush_audit()
             self._publish_progress(msg.plan_id, ctx.clock(), reason)
+            self._emit_ended(msg.plan_id, reason)
             raise ProtocolError(ErrorCode.refused, f"the robot did not start: {e}") from None
         self.lifecycle.start(msg.plan_id, ctx.clock())
         self._executing = msg.plan_id
         self._exec_request = started.request_id
         self._flush_audit()
         self._publish_progress(msg.plan_id, ctx.clock())
+        ctx.events.emit(
+            ExecutionConfirmed(
+                ctx.clock(),
+                plan_id=msg.plan_id,
+                kind=plan.kind,
+                session=req.session.session_id,
+                client=req.session.client,
+            )
+        )
         return ExecutionStarted(plan_id=msg.plan_id, duration_s=started.duration)
 
     def _on_stop(self, req: Request[StopMotion]) -> StopAck:
+        return StopAck(
+            stopped=self.stop_motion(req.msg.reason or "stop requested", req.session.client)
+        )
+
+    def stop_motion(self, why: str, by: str) -> str | None:
+        """Brake to a stop now (any caller: a stop is always allowed); the plan it stopped."""
         plan = self._executing
-        why = req.msg.reason or "stop requested"
-        reason = Reason("stop_requested", f"{why} (by {req.session.client})")
+        reason = Reason("stop_requested", f"{why} (by {by})")
         if plan is not None:
             self._end(plan, "stop", reason)
         elif self._iiwa is not None:
             self._iiwa.stop_motion(reason.message)
-        return StopAck(stopped=plan)
+        return plan
 
     # -- output --------------------------------------------------------------------------------
     def _publish_progress(self, plan_id: str, now: float, reason: Reason | None = None) -> None:

@@ -74,7 +74,7 @@ from protocol.navigation import (
     TargetState,
 )
 from server import transforms as tf
-from server.events import ClickerNudge, ClickerSelect
+from server.events import ClickerNudge, ClickerSelect, TargetSet
 from server.frames import FrameError
 from server.navigation.errors import NavigationError
 from server.navigation.femoroplasty import DrillPose, femoroplasty_pose
@@ -604,6 +604,17 @@ class NavigationService(Service):
             ctx.frames.remove("MRI", INSTRUMENT_FRAME)
         else:
             ctx.frames.set("MRI", INSTRUMENT_FRAME, T, source=SOURCE, static=True)
+        t = self.targeting.target if self.targeting is not None else None
+        ctx.events.emit(
+            TargetSet(
+                ctx.clock(),
+                available=T is not None,
+                point=None if t is None else _v3(t.point),
+                name="" if t is None else t.name or "",
+                how="" if t is None else t.source,
+                reason=reason,
+            )
+        )
 
     def _change(self, change: Any) -> asyncio.Future[Any]:
         """Run ``change()`` (a Targeting method) in the worker, then the pose for the target it
