@@ -19,6 +19,8 @@ rams-stub sim-clicker --aim X Y Z --script press:0.15
 rams-stub calibrate hmd|pivot|register|robot
                                        a calibration run with simulated measurements (needs a
                                        simulated daemon); prints the stored result
+rams-stub procedure tms|femoroplasty   a whole procedure through the daemon's workflow, every
+                                       step played with simulated measurements; prints each
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from clients.unity_stub import calibrate, motion, planning
+from clients.unity_stub import calibrate, motion, planning, procedure
 from clients.unity_stub.client import StubClient, StubError
 from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS, scenario
 from clients.unity_stub.unity import Vec3, quat_conj, rotate
@@ -132,6 +134,29 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--fle-mm", type=float, default=1.0, help="register: fiducial error")
     ca.add_argument("--yes", action="store_true", help="robot: confirm each motion unasked")
     ca.add_argument("--force-lease", action="store_true")
+    pr = sub.add_parser(
+        "procedure", help="a whole procedure through the workflow (simulated daemon)"
+    )
+    pr.add_argument("procedure", choices=["tms", "femoroplasty"])
+    pr.add_argument("--seed", type=int, default=1, help="of the simulated measurement noise")
+    pr.add_argument("--seconds", type=float, default=4.0, help="hmd: how long to look")
+    pr.add_argument("--poses", type=int, default=15, help="pivot: poses")
+    pr.add_argument("--points", type=int, default=40, help="patient: surface points")
+    pr.add_argument(
+        "--use-stored",
+        action="store_true",
+        help="accept each stored calibration the daemon still holds valid instead of a new run",
+    )
+    g = pr.add_mutually_exclusive_group()
+    g.add_argument("--target", default=None, help="a named target or landmark (set_target)")
+    g.add_argument("--mri", nargs=3, type=float, metavar="M", help="target MRI coordinates, m")
+    g.add_argument(
+        "--aim", nargs=3, type=float, metavar="M", help="aim the simulated clicker there, press"
+    )
+    pr.add_argument(
+        "--resume", action="store_true", help="continue the daemon's workflow instead of a new one"
+    )
+    pr.add_argument("--force-lease", action="store_true")
     return p
 
 
@@ -610,6 +635,40 @@ async def cmd_calibrate(args: argparse.Namespace) -> int:
         await c.close()
 
 
+async def cmd_procedure(args: argparse.Namespace) -> int:
+    c = _motion_client(args)
+    welcome = await c.connect()
+    try:
+        if "sim" not in welcome.get("topics", []):
+            print("rams-stub: procedure needs a simulated daemon (the sim topic)", file=sys.stderr)
+            return 1
+        if not await _ensure_lease(c, args.force_lease):
+            return 1
+        await asyncio.sleep(0.5)  # the daemon's first clock probes of this client
+        opts = procedure.Options(
+            hmd_seconds=args.seconds,
+            pivot_poses=args.poses,
+            surface_points=args.points,
+            seed=args.seed,
+            use_stored=args.use_stored,
+            target=args.target if args.mri is None else list(args.mri),
+            aim=args.aim,
+        )
+        final = await procedure.run_procedure(
+            c,
+            args.procedure,
+            options=opts,
+            say=lambda s: print(s, flush=True),
+            start=not args.resume,
+        )
+        return 0 if final["step"] == "done" else 1
+    except StubError as e:
+        print(f"rams-stub: {e.code}: {e.message}", file=sys.stderr)
+        return 1
+    finally:
+        await c.close()
+
+
 COMMANDS = {
     "status": cmd_status,
     "watch": cmd_watch,
@@ -623,6 +682,7 @@ COMMANDS = {
     "mesh": cmd_mesh,
     "sim-clicker": cmd_sim_clicker,
     "calibrate": cmd_calibrate,
+    "procedure": cmd_procedure,
 }
 
 

@@ -1,0 +1,173 @@
+"""A whole procedure from the stub (protocol 1.11): the workflow's steps, each played the way the
+headset app and the operator would, with simulated measurements.
+
+    final = await run_procedure(c, "tms", say=print)      # ends in step "done"
+
+The daemon's workflow says which step comes next; at each the stub does what the operator
+would do there, with the other stub helpers:
+
+- the four calibrations with ``calibrate.py`` (simulated HMD readings, pivot poses, fiducials and
+  surface points, the robot's poses confirmed one by one), or, with ``use_stored``, the stored
+  result accepted (``workflow_advance``) when the daemon still holds a valid one;
+- the target: the simulated clicker aimed at ``aim`` (an MRI point on the surface) and pressed,
+  or, without ``aim``, ``set_target`` with ``target`` (a named target or landmark, or MRI
+  coordinates);
+- the instrument preview accepted; the plan requested (``planning.py``); the trajectory
+  confirmed; the motion followed on the ``execution`` topic (``motion.py``) to its end.
+
+Every step is printed with what the daemon asks the operator to do and the figures of its
+result. Needs a simulated daemon (the ``sim`` topic) and the control lease.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from clients.unity_stub import calibrate, motion, planning
+from clients.unity_stub.client import StubClient, StubError
+
+#: default targets the simulated robot reaches in the default scene
+DEFAULT_TARGET: dict[str, str | Sequence[float]] = {
+    "tms": "DLPFC_F3",  # Fox et al. 2012, the EEG F3 site (left DLPFC)
+    "femoroplasty": (0.025, -0.025, 0.045),  # on the femoral neck, anterior-lateral (MRI, m)
+}
+
+
+@dataclass
+class Options:
+    """How the stub plays each step (fewer samples: a faster, less accurate run)."""
+
+    hmd_seconds: float = 4.0
+    pivot_poses: int = 15
+    surface_points: int = 40
+    seed: int = 1
+    use_stored: bool = False
+    target: str | Sequence[float] | None = None  # None: DEFAULT_TARGET of the procedure
+    aim: Sequence[float] | None = None  # an MRI surface point: target with the clicker
+    step_timeout_s: float = 120.0
+
+
+async def workflow(c: StubClient) -> dict[str, Any]:
+    return await c.request({"type": "get_workflow"})
+
+
+async def _until_step_leaves(c: StubClient, step: str, timeout: float) -> dict[str, Any]:
+    """Poll the workflow until it is no longer at ``step``; its state."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout
+    while True:
+        st = await workflow(c)
+        if st["step"] != step:
+            return st
+        if loop.time() > end:
+            raise TimeoutError(f"the workflow stayed at {step} for {timeout:g} s: {st['next']}")
+        await asyncio.sleep(0.1)
+
+
+def describe_result(r: dict[str, Any]) -> str:
+    figs = ", ".join(f"{k} {v:.3g}" for k, v in sorted(r.get("figures", {}).items())[:6])
+    rec = f" record {r['record']}" if r.get("record") is not None else ""
+    plan = f" plan {r['plan_id']}" if r.get("plan_id") else ""
+    detail = f" {r['detail']}" if r.get("detail") else ""
+    return f"{r['step']}: {r['how']}{rec}{plan}{detail}" + (f" ({figs})" if figs else "")
+
+
+async def _set_target(c: StubClient, procedure: str, opts: Options) -> None:
+    if opts.aim is not None:
+        await c.request(
+            {"type": "sim_clicker", "aim": list(opts.aim), "standoff_m": 0.05}, timeout=10.0
+        )
+        await asyncio.sleep(0.3)  # the tracker and the ray see the clicker there
+        await c.request({"type": "sim_clicker", "script": "press:0.15,idle:0.2"}, timeout=10.0)
+        return
+    t = opts.target if opts.target is not None else DEFAULT_TARGET[procedure]
+    msg: dict[str, Any] = {"type": "set_target"}
+    if isinstance(t, str):
+        msg["name"] = t
+    else:
+        msg["mri"] = [float(v) for v in t]
+    await c.request(msg, timeout=30.0)
+
+
+async def _try_stored(c: StubClient, step: str) -> bool:
+    try:
+        await c.request({"type": "workflow_advance", "step": step})
+    except StubError as e:
+        if e.code != "wrong_step":
+            raise
+        return False
+    return True
+
+
+async def run_procedure(
+    c: StubClient,
+    procedure: str,
+    *,
+    options: Options | None = None,
+    say: Callable[[str], None] = print,
+    start: bool = True,
+) -> dict[str, Any]:
+    """Play ``procedure`` (tms | femoroplasty) to its end; the last workflow state. ``start``
+    false: continue the workflow the daemon has (e.g. one resumed after a restart)."""
+    opts = options or Options()
+    await calibrate.ensure_lease(c)
+    await c.subscribe("execution")
+    if start:
+        st = await c.request({"type": "workflow_start", "procedure": procedure})
+    else:
+        st = await workflow(c)
+    say(f"workflow {st['workflow']}: {st['procedure']}, {len(st['steps']) - 1} steps")
+    preview: dict[str, Any] | None = None
+    seen = 0
+    while st["step"] not in ("done", "aborted"):
+        step = st["step"]
+        say(f"[{step}] {st['next']}")
+        if step in ("hmd_calibration", "clicker_calibration", "patient_registration") or (
+            step == "robot_registration"
+        ):
+            if opts.use_stored and await _try_stored(c, step):
+                say("  accepted the stored result")
+            else:
+                r = await _calibration(c, step, opts)
+                say("  " + calibrate.describe(r).replace("\n", "\n  "))
+        elif step == "target":
+            await _set_target(c, procedure, opts)
+        elif step == "instrument_preview":
+            await c.request({"type": "workflow_advance", "step": step})
+        elif step == "plan":
+            preview = await planning.plan(c, target="navigation")
+            say("  " + planning.describe_trajectory(preview).replace("\n", "\n  "))
+        elif step in ("trajectory_preview", "confirm"):
+            if preview is None or preview["plan_id"] != st.get("plan_id"):
+                # not a preview of ours (another client's, or before a restart): plan again
+                preview = await planning.plan(c, target="navigation")
+                say("  " + planning.describe_trajectory(preview).replace("\n", "\n  "))
+                st = await workflow(c)
+                continue
+            started = await motion.confirm(c, preview)
+            say(f"  confirmed: executing {started['plan_id']} ({started['duration_s']:.2f} s)")
+        elif step == "execute":
+            plan_id = st["plan_id"]
+            final = await motion.follow(c, plan_id, timeout=opts.step_timeout_s)
+            say(f"  motion {final['state']}" + (f": {final['message']}" if final["code"] else ""))
+        st = await _until_step_leaves(c, step, opts.step_timeout_s)
+        for r in st["completed"][seen:]:
+            say(f"  done {describe_result(r)}")
+        seen = len(st["completed"])
+    say(f"[{st['step']}] {st['next']}")
+    return st
+
+
+async def _calibration(c: StubClient, step: str, opts: Options) -> dict[str, Any]:
+    if step == "hmd_calibration":
+        return await calibrate.calibrate_hmd(c, seconds=opts.hmd_seconds, seed=opts.seed)
+    if step == "clicker_calibration":
+        return await calibrate.calibrate_pivot(c, poses=opts.pivot_poses, seed=opts.seed + 1)
+    if step == "patient_registration":
+        return await calibrate.register_patient(
+            c, points=opts.surface_points, seed=opts.seed + 2, auto=True
+        )
+    return await calibrate.register_robot(c)
