@@ -8,9 +8,9 @@ anatomy (the calibrations' errors, measured against the truth, plus the robot's)
 mid-procedure resumes at the last completed step; an abort mid-motion stops the robot; hostile
 requests get typed errors and change nothing.
 
-Calibrations use fewer samples than the defaults (4 robot poses, 10 pivot poses, 24 surface
+Calibrations use fewer samples than the defaults (4 robot poses, 10 pivot poses, 40 surface
 points, 2 s of HMD readings), which keeps a whole procedure near a minute on a loaded 2-core
-machine; the accuracy bounds follow from the errors those runs actually have.
+machine; the accuracy bounds follow from the errors those runs have against the truth.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ FAST: dict[str, Any] = {
     "services.calibration.surface_min_points": 20,
     "services.calibration.pivot_min_samples": 8,
 }
-QUICK = ["--seconds", "2", "--poses", "10", "--points", "24"]
-OPTIONS = procedure.Options(hmd_seconds=2.0, pivot_poses=10, surface_points=24)
+QUICK = ["--seconds", "2", "--poses", "10", "--points", "40"]
+OPTIONS = procedure.Options(hmd_seconds=2.0, pivot_poses=10, surface_points=40)
 
 
 async def expect(c: StubClient, msg: dict[str, Any], code: str, text: str = "") -> str:
@@ -70,7 +70,17 @@ def placement_errors(d: Daemon, plan_id: str) -> dict[str, float]:
     true_goal = tf.invert(w.T_N_robot_base) @ w.T_N_MRI() @ T_MRI_goal
     total = pose_error(true_goal, actual)
     chain = pose_error(true_goal, planned)  # what the calibrations put into the goal
+    # the chain's parts: the patient registration, and the robot base in the tracker
+    G = w.T_N_MRI() @ T_MRI_goal
+    est_reg = w.T_N_O_head @ d.frames.get("O_head", "MRI").T @ T_MRI_goal
+    patient = pose_error(G, est_reg)
+    est_base = d.frames.get("N", "robot_base").T
+    base = pose_error(tf.invert(w.T_N_robot_base) @ G, tf.invert(est_base) @ G)
     return {
+        "patient_mm": patient.translation[0] * 1e3,
+        "patient_deg": math.degrees(patient.rotation[0]),
+        "base_mm": base.translation[0] * 1e3,
+        "base_deg": math.degrees(base.rotation[0]),
         "robot_mm": robot.translation[0] * 1e3,
         "robot_deg": math.degrees(robot.rotation[0]),
         "chain_mm": chain.translation[0] * 1e3,
@@ -82,14 +92,20 @@ def placement_errors(d: Daemon, plan_id: str) -> dict[str, float]:
 
 def check_placement(e: dict[str, float]) -> None:
     print("\nplacement: " + ", ".join(f"{k} {v:.3f}" for k, v in e.items()))
-    # the robot: at rest within the follower's tolerance of the planned joints (2e-3 rad each)
+    # against the plan: at rest within the follower's tolerance of the planned joints
     assert e["robot_mm"] < 2.0 and e["robot_deg"] < 0.6
-    # the whole: no more than the calibrations' error plus the robot's (with 0.2 mm, 0.05 deg
-    # for the tracker noise in the robot run's averaged readings); the calibrations themselves
-    # within what these short runs give (FRE 0.6 mm, 4 robot poses)
-    assert e["total_mm"] < e["chain_mm"] + e["robot_mm"] + 0.2
-    assert e["total_deg"] < e["chain_deg"] + e["robot_deg"] + 0.05
-    assert e["chain_mm"] < 5.0 and e["chain_deg"] < 2.5
+    # against the true anatomy: no more than the calibrations put into the goal plus the robot's
+    # own error, and the calibrations' error no more than the patient registration's and the
+    # robot base's (measured against the truth) plus the tracked patient marker's noise when the
+    # plan was made (0.25 mm RMS per reading, levered to the goal: 0.5 mm, 0.1 deg)
+    assert e["total_mm"] <= e["chain_mm"] + e["robot_mm"] + 1e-6
+    assert e["total_deg"] <= e["chain_deg"] + e["robot_deg"] + 1e-6
+    assert e["chain_mm"] < e["patient_mm"] + e["base_mm"] + 0.5
+    assert e["chain_deg"] < e["patient_deg"] + e["base_deg"] + 0.1
+    # what these short runs give (4 fiducials with 1 mm FLE and 40 surface points; 4 robot
+    # poses): the registration's rotation about the head dominates
+    assert e["patient_mm"] < 3.0 and e["patient_deg"] < 3.0
+    assert e["base_mm"] < 2.0 and e["base_deg"] < 0.5
 
 
 # -- a whole TMS procedure, the stub's command line -------------------------------------------
@@ -145,13 +161,23 @@ async def test_rams_stub_procedure_tms_ends_done_with_the_coil_where_the_plan_pu
         async with rig.operator(d.port, name="hl2b") as op:
             await motion.take_lease(op)
             await _hostile(d, op)
+            # the coil is on the head: back to home first (a joint move, previewed, confirmed)
+            home = await motion.move_to(op, named="home")
+            await motion.confirm(op, home)
+            assert (await motion.follow(op, home["plan_id"], timeout=60.0))["state"] == "done"
             opts = procedure.Options(use_stored=True, target="DLPFC_5cm")
             said: list[str] = []
             run = asyncio.create_task(
                 procedure.run_procedure(op, "tms", options=opts, say=said.append)
             )
             try:
-                await until(lambda: wf_step(d) == "execute", 120.0, "the second run to execute")
+
+                async def executing() -> None:
+                    while wf_step(d) != "execute":
+                        assert not run.done(), f"the second run ended: {said}"
+                        await asyncio.sleep(0.05)
+
+                await asyncio.wait_for(executing(), 120.0)
                 goal = (
                     d.services["execution"]
                     .lifecycle.plan(  # type: ignore[attr-defined]

@@ -36,6 +36,9 @@ DEFAULT_TARGET: dict[str, str | Sequence[float]] = {
 }
 
 
+CONFIRM_TIMEOUT_S = 60.0
+
+
 @dataclass
 class Options:
     """How the stub plays each step (fewer samples: a faster, less accurate run)."""
@@ -147,7 +150,16 @@ async def run_procedure(
                 say("  " + planning.describe_trajectory(preview).replace("\n", "\n  "))
                 st = await workflow(c)
                 continue
-            started = await motion.confirm(c, preview)
+            # the planner re-checks the plan against the scene now, in its worker processes
+            # (a worker's first check loads the scene): longer than a joint move's confirm
+            started = await c.request(
+                {
+                    "type": "confirm_execute",
+                    "plan_id": preview["plan_id"],
+                    "lease_generation": preview["lease_generation"],
+                },
+                timeout=CONFIRM_TIMEOUT_S,
+            )
             say(f"  confirmed: executing {started['plan_id']} ({started['duration_s']:.2f} s)")
         elif step == "execute":
             plan_id = st["plan_id"]
