@@ -355,3 +355,49 @@ async def test_store_calls_never_block_the_loop(tmp_path: Path) -> None:
         assert store.status()["writes"] >= 150
     finally:
         await store.close()
+
+
+async def test_a_version_1_database_is_migrated_to_the_workflow_table_and_keeps_its_rows(
+    tmp_path: Path,
+) -> None:
+    from server.store import MIGRATIONS
+
+    db = tmp_path / DB_NAME
+    with contextlib.closing(sqlite3.connect(db)) as c:  # what a daemon of schema 1 left behind
+        c.executescript(MIGRATIONS[0])
+        c.execute(
+            "INSERT INTO calibrations (kind, data, meta, created) VALUES (?, ?, ?, ?)",
+            ("pivot:clicker", '{"tip": [0, 0, 0.16]}', "{}", 1.0),
+        )
+        c.execute("PRAGMA user_version = 1")
+        c.commit()
+    store = await Store.open(tmp_path)
+    try:
+        rec = await store.latest_calibration("pivot:clicker")
+        assert rec is not None and rec.data == {"tip": [0, 0, 0.16]}
+        assert await store.get_calibration(rec.id) == rec
+        assert await store.get_registration(rec.id) is None  # another table
+        assert await store.latest_workflow_state() is None
+        a = await store.put_workflow_state(1, "tms", "target", {"step": "target"})
+        b = await store.put_workflow_state(2, "femoroplasty", "hmd_calibration", {"n": 2})
+        last = await store.latest_workflow_state()
+        assert last is not None and (last.id, last.workflow, last.procedure, last.step) == (
+            b,
+            2,
+            "femoroplasty",
+            "hmd_calibration",
+        )
+        assert a < b and last.data == {"n": 2}
+        for bad in (
+            (0, "tms", "x", {}),
+            (True, "tms", "x", {}),
+            (1, "", "x", {}),
+            (1, "t", "x", []),
+        ):
+            with pytest.raises((ValueError, TypeError)):
+                await store.put_workflow_state(*bad)  # type: ignore[arg-type]
+        assert (await store.latest_workflow_state()) == last  # nothing written
+    finally:
+        await store.close()
+    with contextlib.closing(sqlite3.connect(db)) as c:
+        assert c.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2

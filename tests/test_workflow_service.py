@@ -40,6 +40,9 @@ FAST: dict[str, Any] = {
     "services.calibration.robot_settle_s": 0.1,
     "services.calibration.surface_min_points": 20,
     "services.calibration.pivot_min_samples": 8,
+    # no warm-up (robot_rig: it competes with the FRI loop during the robot run), so the first
+    # plan starts the planner's worker: on a loaded machine longer than the default 30 s
+    "services.planning.job_timeout_s": 120.0,
 }
 QUICK = ["--seconds", "2", "--poses", "10", "--points", "40"]
 OPTIONS = procedure.Options(hmd_seconds=2.0, pivot_poses=10, surface_points=40)
@@ -115,6 +118,8 @@ async def test_rams_stub_procedure_tms_ends_done_with_the_coil_where_the_plan_pu
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     async with rig.simulated_daemon(tmp_path, **FAST) as d:
+        assert d.world is not None
+        q_start = d.world.joint_positions()
         args = cli.build_parser().parse_args(
             ["--port", str(d.port), "--name", "hl2", "procedure", "tms", *QUICK]
         )
@@ -161,8 +166,9 @@ async def test_rams_stub_procedure_tms_ends_done_with_the_coil_where_the_plan_pu
         async with rig.operator(d.port, name="hl2b") as op:
             await motion.take_lease(op)
             await _hostile(d, op)
-            # the coil is on the head: back to home first (a joint move, previewed, confirmed)
-            home = await motion.move_to(op, named="home")
+            # the coil is on the head: back where the robot began first (a joint move, previewed
+            # and confirmed; the tracker sees the tool marker there)
+            home = await motion.move_to(op, joints=[float(v) for v in q_start])
             await motion.confirm(op, home)
             assert (await motion.follow(op, home["plan_id"], timeout=60.0))["state"] == "done"
             opts = procedure.Options(use_stored=True, target="DLPFC_5cm")
