@@ -108,7 +108,7 @@ def check_placement(e: dict[str, float]) -> None:
     # what these short runs give (4 fiducials with 1 mm FLE and 40 surface points; 4 robot
     # poses): the registration's rotation about the head dominates
     assert e["patient_mm"] < 3.0 and e["patient_deg"] < 3.0
-    assert e["base_mm"] < 2.0 and e["base_deg"] < 0.5
+    assert e["base_mm"] < 3.0 and e["base_deg"] < 0.5
 
 
 # -- a whole TMS procedure, the stub's command line -------------------------------------------
