@@ -9,7 +9,7 @@ mid-procedure resumes at the last completed step; an abort mid-motion stops the 
 requests get typed errors and change nothing.
 
 Calibrations use fewer samples than the defaults (4 robot poses, 10 pivot poses, 40 surface
-points, 2 s of HMD readings), which keeps a whole procedure near a minute on a loaded 2-core
+points, 3 s of HMD readings), which keeps a whole procedure near a minute on a loaded 2-core
 machine; the accuracy bounds follow from the errors those runs have against the truth.
 """
 
@@ -44,8 +44,8 @@ FAST: dict[str, Any] = {
     # plan starts the planner's worker: on a loaded machine longer than the default 30 s
     "services.planning.job_timeout_s": 120.0,
 }
-QUICK = ["--seconds", "2", "--poses", "10", "--points", "40"]
-OPTIONS = procedure.Options(hmd_seconds=2.0, pivot_poses=10, surface_points=40)
+QUICK = ["--seconds", "3", "--poses", "10", "--points", "40"]
+OPTIONS = procedure.Options(hmd_seconds=3.0, pivot_poses=10, surface_points=40)
 
 
 async def expect(c: StubClient, msg: dict[str, Any], code: str, text: str = "") -> str:
@@ -207,9 +207,9 @@ async def test_rams_stub_procedure_tms_ends_done_with_the_coil_where_the_plan_pu
             ex = d.services["execution"]
             status = ex.lifecycle.status(svc.workflow.plan_id)  # type: ignore[attr-defined]
             assert (status.state.value, status.code) == ("stopped", "stop_requested")
-            assert "workflow 2 aborted" in status.reason and "hl2b" in status.reason
+            assert "workflow 3 aborted" in status.reason and "hl2b" in status.reason
         audit = await d.store.audit(limit=10000)
-        abort = [a for a in audit if a.what == "workflow 2 tms abort"]
+        abort = [a for a in audit if a.what == "workflow 3 tms abort"]
         assert len(abort) == 1 and abort[0].client == "hl2b" and "test" in abort[0].detail["detail"]
 
 

@@ -134,7 +134,7 @@ async def run_procedure(
             if opts.use_stored and await _try_stored(c, step):
                 say("  accepted the stored result")
             else:
-                r = await _calibration(c, step, opts)
+                r = await _calibration(c, step, opts, say)
                 say("  " + calibrate.describe(r).replace("\n", "\n  "))
         elif step == "target":
             await _set_target(c, procedure, opts)
@@ -173,9 +173,30 @@ async def run_procedure(
     return st
 
 
-async def _calibration(c: StubClient, step: str, opts: Options) -> dict[str, Any]:
+CALIBRATION_ATTEMPTS = 3
+
+
+async def _calibration(
+    c: StubClient, step: str, opts: Options, say: Callable[[str], None]
+) -> dict[str, Any]:
+    """One calibration run; again (up to 3 times in all) when the daemon refuses it for what a
+    busy machine causes: too few HMD readings paired in time, a robot pose's motion stopped or
+    its confirm refused (the robot state late by a few milliseconds)."""
+    for attempt in range(1, CALIBRATION_ATTEMPTS + 1):
+        try:
+            return await _one_run(c, step, opts, attempt)
+        except StubError as e:
+            if attempt == CALIBRATION_ATTEMPTS or e.code not in ("degenerate_input", "refused"):
+                raise
+            say(f"  {e.code}: {e.message}: running it again")
+            await asyncio.sleep(0.5)
+    raise AssertionError("unreachable")
+
+
+async def _one_run(c: StubClient, step: str, opts: Options, attempt: int) -> dict[str, Any]:
     if step == "hmd_calibration":
-        return await calibrate.calibrate_hmd(c, seconds=opts.hmd_seconds, seed=opts.seed)
+        seconds = opts.hmd_seconds * attempt  # more readings when too few were paired
+        return await calibrate.calibrate_hmd(c, seconds=seconds, seed=opts.seed + 10 * attempt)
     if step == "clicker_calibration":
         return await calibrate.calibrate_pivot(c, poses=opts.pivot_poses, seed=opts.seed + 1)
     if step == "patient_registration":
