@@ -214,6 +214,8 @@ class ExecutionEnded(PipelineEvent):
     state: str
     code: str = ""
     message: str = ""
+    session: str = ""  # who stopped it (stop_motion, a workflow abort); empty: the daemon
+    client: str = ""
 
 
 E = TypeVar("E", bound=DeviceEvent)

@@ -178,17 +178,22 @@ async def test_rams_stub_procedure_tms_ends_done_with_the_coil_where_the_plan_pu
             )
             try:
 
-                async def executing() -> None:
-                    while wf_step(d) != "execute":
+                async def executing(not_plan: str | None = None) -> str:
+                    while wf_step(d) != "execute" or svc.workflow.plan_id == not_plan:  # type: ignore[attr-defined]
                         assert not run.done(), f"the second run ended: {said}"
                         await asyncio.sleep(0.05)
+                    return str(svc.workflow.plan_id)  # type: ignore[attr-defined]
 
-                await asyncio.wait_for(executing(), 120.0)
+                # a stop mid-motion (from another client): back to the plan step, the stop
+                # audited with who sent it; the stub plans again from where the robot stopped
+                first = await asyncio.wait_for(executing(), 120.0)
+                await asyncio.sleep(0.5)
+                async with rig.operator(d.port, name="nurse") as nurse:
+                    await nurse.request({"type": "stop_motion", "reason": "too close"})
+                second = await asyncio.wait_for(executing(first), 120.0)
                 goal = (
                     d.services["execution"]
-                    .lifecycle.plan(  # type: ignore[attr-defined]
-                        svc.workflow.plan_id  # type: ignore[attr-defined]
-                    )
+                    .lifecycle.plan(second)  # type: ignore[attr-defined]
                     .trajectory.positions[-1]
                 )
                 await asyncio.sleep(0.5)
@@ -199,7 +204,7 @@ async def test_rams_stub_procedure_tms_ends_done_with_the_coil_where_the_plan_pu
             except BaseException:
                 run.cancel()
                 raise
-            assert any("motion stopped" in s for s in said), said
+            assert sum("motion stopped" in s for s in said) == 2, said
             accepted = [s for s in said if "accepted the stored result" in s]
             assert len(accepted) == 4, said
             q = await rig.at_rest(lambda: np.asarray(d.world.joint_positions()))  # type: ignore[union-attr]
@@ -209,6 +214,9 @@ async def test_rams_stub_procedure_tms_ends_done_with_the_coil_where_the_plan_pu
             assert (status.state.value, status.code) == ("stopped", "stop_requested")
             assert "workflow 3 aborted" in status.reason and "hl2b" in status.reason
         audit = await d.store.audit(limit=10000)
+        stop = [a for a in audit if a.what == "workflow 3 tms plan_ended"]
+        assert len(stop) == 1 and stop[0].client == "nurse" and stop[0].result == "plan"
+        assert "too close" in stop[0].detail["detail"] and stop[0].session
         abort = [a for a in audit if a.what == "workflow 3 tms abort"]
         assert len(abort) == 1 and abort[0].client == "hl2b" and "test" in abort[0].detail["detail"]
 

@@ -288,7 +288,9 @@ class ExecutionService(Service):
             self._last_progress = now
             self._publish_progress(plan, now)
 
-    def _end(self, plan_id: str, how: str, reason: Reason | None) -> None:
+    def _end(
+        self, plan_id: str, how: str, reason: Reason | None, by: tuple[str, str] = ("", "")
+    ) -> None:
         """Finish, stop or fault the executing plan; brake unless it finished."""
         ctx = self._ctx
         assert ctx is not None
@@ -309,9 +311,11 @@ class ExecutionService(Service):
             ctx.log.warning("execution %s: %s (%s)", how, reason.message, plan_id)
         self._flush_audit()
         self._publish_progress(plan_id, now, reason)
-        self._emit_ended(plan_id, reason)
+        self._emit_ended(plan_id, reason, by)
 
-    def _emit_ended(self, plan_id: str, reason: Reason | None) -> None:
+    def _emit_ended(
+        self, plan_id: str, reason: Reason | None, by: tuple[str, str] = ("", "")
+    ) -> None:
         """Tell the bus a plan ended (done, stopped, faulted, refused): once per end."""
         assert self._ctx is not None
         st = self.lifecycle.status(plan_id)
@@ -323,6 +327,8 @@ class ExecutionService(Service):
                 state=st.state.value,
                 code="" if reason is None else reason.code,
                 message="" if reason is None else reason.message,
+                session=by[0],
+                client=by[1],
             )
         )
 
@@ -485,16 +491,15 @@ class ExecutionService(Service):
         return ExecutionStarted(plan_id=msg.plan_id, duration_s=started.duration)
 
     def _on_stop(self, req: Request[StopMotion]) -> StopAck:
-        return StopAck(
-            stopped=self.stop_motion(req.msg.reason or "stop requested", req.session.client)
-        )
+        why = req.msg.reason or "stop requested"
+        return StopAck(stopped=self.stop_motion(why, req.session.client, req.session.session_id))
 
-    def stop_motion(self, why: str, by: str) -> str | None:
+    def stop_motion(self, why: str, by: str, session: str = "") -> str | None:
         """Brake to a stop now (any caller: a stop is always allowed); the plan it stopped."""
         plan = self._executing
         reason = Reason("stop_requested", f"{why} (by {by})")
         if plan is not None:
-            self._end(plan, "stop", reason)
+            self._end(plan, "stop", reason, (session, by))
         elif self._iiwa is not None:
             self._iiwa.stop_motion(reason.message)
         return plan

@@ -51,6 +51,7 @@ from server.routing import Request, Rule
 from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
 from server.workflow import (
     CALIBRATION_OF,
+    DAEMON,
     DURABLE,
     ORDER,
     Actor,
@@ -310,7 +311,7 @@ class WorkflowService(Service):
             why = f"workflow {self.number} aborted" + (
                 f": {req.msg.reason}" if req.msg.reason else ""
             )
-            execution.stop_motion(why, req.session.client)
+            execution.stop_motion(why, req.session.client, req.session.session_id)
         self._changed()
         return self._reply(req)
 
@@ -371,8 +372,9 @@ class WorkflowService(Service):
         self._observe(lambda wf: wf.confirmed(ev.plan_id, ev.stamp, by))
 
     def _on_ended(self, ev: ExecutionEnded) -> None:
+        by = Actor(ev.session, ev.client) if ev.client else DAEMON
         self._observe(
-            lambda wf: wf.motion_ended(ev.plan_id, ev.state, ev.code, ev.message, ev.stamp)
+            lambda wf: wf.motion_ended(ev.plan_id, ev.state, ev.code, ev.message, ev.stamp, by)
         )
 
     # -- after each change: the target already set, publish, persist, audit --------------------
