@@ -77,7 +77,7 @@ _WORDS = {
     Procedure.FEMOROPLASTY: {
         "anatomy": "femur",
         "instrument": "drill and injector",
-        "target": "the entry point on the femur",
+        "target": "the entry point",
     },
 }
 
