@@ -28,6 +28,7 @@ from clients.unity_stub.client import StubClient, StubError
 from server import transforms as tf
 from server.app import Daemon
 from server.calibration import pose_error
+from server.config import load_config
 from server.planning.robot import Kinematics
 from tests import robot_rig as rig
 from tests.waiting import until
@@ -311,3 +312,65 @@ async def test_a_femoroplasty_procedure_ends_done_with_the_drill_where_the_plan_
         assert any("femur" in s and "[patient_registration]" in s for s in said)
         await rig.at_rest(lambda: np.asarray(d.world.joint_positions()))  # type: ignore[union-attr]
         check_placement(placement_errors(d, st["plan_id"]))
+
+
+# -- the events the service follows, emitted on the real daemon's bus ---------------------------
+
+
+async def test_the_service_follows_the_bus_and_stores_a_nudged_target_once_a_second(
+    tmp_path: Path,
+) -> None:
+    from server.events import CalibrationStored, ExecutionEnded, PreviewReady, TargetSet
+    from tests.conftest import DEVICES_OFF
+
+    d = Daemon(load_config(None, {"server.port": 0, "data_dir": str(tmp_path), **DEVICES_OFF}))
+    await d.start()
+    try:
+        svc = d.services["workflow"]
+        async with rig.operator(d.port) as op:
+            await motion.take_lease(op)
+            sub = await op.subscribe("workflow")
+            await op.request({"type": "workflow_start", "procedure": "tms"})
+            now = d.clock()
+            for k, proc in enumerate(("hmd", "pivot", "patient", "robot")):
+                # another run's result (not this step's) changes nothing
+                d.events.emit(CalibrationStored(now, "robot" if k == 0 else "hmd", 9, 1, "", ""))
+                d.events.emit(CalibrationStored(now, proc, k + 1, k + 1, "s", "op"))
+            assert wf_step(d) == "target"
+            completed = svc.workflow.results  # type: ignore[attr-defined]
+            assert [completed[s].record for s in list(completed)] == [1, 2, 3, 4]
+            d.events.emit(PreviewReady(now, "a" * 16, "joint_move", "s", "op"))  # not ours
+            assert wf_step(d) == "target"
+            d.events.emit(TargetSet(now, True, (0.01, 0.02, 0.03), "DLPFC_F3", "named"))
+            assert wf_step(d) == "instrument_preview"
+            await until(lambda: not svc._writes, 5.0, "the writes")  # type: ignore[attr-defined]
+            assert d.store is not None
+            rows_before = (await d.store.latest_workflow_state()).id  # type: ignore[union-attr]
+            audit_before = len(await d.store.audit(limit=100000))
+            # the joystick: a target step every 50 ms for 1.5 s
+            for i in range(30):
+                p = (0.01 + 1e-4 * i, 0.02, 0.03)
+                d.events.emit(TargetSet(d.clock(), True, p, "", "nudge"))
+                await asyncio.sleep(0.05)
+            await until(lambda: not svc._writes, 5.0, "the writes")  # type: ignore[attr-defined]
+            rows = (await d.store.latest_workflow_state()).id - rows_before  # type: ignore[union-attr]
+            audits = len(await d.store.audit(limit=100000)) - audit_before
+            assert 1 <= rows <= 3 and 1 <= audits <= 3, (rows, audits)  # 30 nudges, ~1.5 s
+            # every one was published (reliable), the last with the nudged target
+            seen = []
+            while True:
+                try:
+                    seen.append(await sub.next(timeout=0.5))
+                except TimeoutError:
+                    break
+            assert "0.0129" in seen[-1]["status"]["current"]["detail"]
+            # the plan, then its end: stopped sends the workflow back to plan
+            d.events.emit(PreviewReady(d.clock(), "b" * 16, "placement", "s", "op"))
+            assert wf_step(d) == "trajectory_preview"
+            d.events.emit(ExecutionEnded(d.clock(), "c" * 16, "placement", "stopped"))  # not ours
+            assert wf_step(d) == "trajectory_preview"
+            d.events.emit(ExecutionEnded(d.clock(), "b" * 16, "placement", "refused", "scene"))
+            assert wf_step(d) == "plan"
+            await op.request({"type": "workflow_abort"})
+    finally:
+        await d.stop()

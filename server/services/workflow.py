@@ -121,6 +121,7 @@ class WorkflowService(Service):
         self._writes: set[asyncio.Task[None]] = set()
         self._write_lock = asyncio.Lock()
         self._restore_note = ""
+        self._last_often = -1e9  # when a frequent change (a nudge) was last stored
         self.write_errors = 0
 
     def __repr__(self) -> str:
@@ -326,12 +327,12 @@ class WorkflowService(Service):
         return svc if isinstance(svc, ExecutionService) else None
 
     # -- what the other services did -----------------------------------------------------------
-    def _observe(self, fn: Callable[[Workflow], Transition | None]) -> None:
+    def _observe(self, fn: Callable[[Workflow], Transition | None], often: bool = False) -> None:
         wf = self.workflow
         if wf is None or not wf.active:
             return
         if fn(wf) is not None:
-            self._changed()
+            self._changed(often)
             if wf.step in CALIBRATION_OF or wf.step is Step.TARGET:
                 self._spawn(self._refresh_stored())
 
@@ -349,7 +350,11 @@ class WorkflowService(Service):
             figures = {"x_m": p[0], "y_m": p[1], "z_m": p[2]}
         else:
             detail, figures = ev.reason or "the target was cleared", {}
-        self._observe(lambda wf: wf.target(ev.available, detail, figures, ev.stamp))
+        wf = self.workflow
+        nudge = (
+            ev.how == "nudge" and wf is not None and wf.step is Step.INSTRUMENT_PREVIEW
+        )  # the joystick moves the target every 50 ms: stored and audited once a second
+        self._observe(lambda wf: wf.target(ev.available, detail, figures, ev.stamp), nudge)
 
     def _on_preview(self, ev: PreviewReady) -> None:
         by = Actor(ev.session, ev.client)
@@ -378,14 +383,20 @@ class WorkflowService(Service):
         )
 
     # -- after each change: the target already set, publish, persist, audit --------------------
-    def _changed(self) -> None:
+    def _changed(self, often: bool = False) -> None:
+        """Publish the change; store it and its audit records (``often``: a change that repeats
+        many times a second, such as a nudged target, is stored at most once a second)."""
         wf = self.workflow
         assert wf is not None and self._ctx is not None
         if wf.step is Step.TARGET:
             self._adopt_target(wf)
         records = wf.take_audit()
-        snapshot = wf.snapshot()
         self._publish()
+        now = self._ctx.clock()
+        if often and now - self._last_often < 1.0:
+            return
+        self._last_often = now if often else -1e9
+        snapshot = wf.snapshot()
         self._spawn(self._write(self.number, wf.procedure.value, wf.step.value, snapshot, records))
 
     def _adopt_target(self, wf: Workflow) -> None:
