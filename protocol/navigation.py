@@ -25,7 +25,18 @@ from typing import Literal
 
 from pydantic import ConfigDict, Field
 
-from protocol.common import Bool, Float, FrameName, Int, Name, Pose, RequestId, Vec3, WireModel
+from protocol.common import (
+    Bool,
+    Float,
+    FrameName,
+    Int,
+    Name,
+    Pose,
+    RequestId,
+    Stamp,
+    Vec3,
+    WireModel,
+)
 from protocol.topics import TopicSample
 
 NAVIGATION_MINOR = 7
@@ -39,7 +50,8 @@ MESH_LAYOUT = "vertices:float32[N,3] normals:float32[N,3] faces:uint32[M,3] litt
 
 # -- requests ------------------------------------------------------------------------------------
 class SetTarget(WireModel):
-    """Set the target by ``name`` or by ``mri`` coordinates (exactly one of them)."""
+    """Set the target by ``name``, by ``mri`` coordinates, or by accepting the pending
+    ``proposal`` (exactly one of them)."""
 
     type: Literal["set_target"] = "set_target"
     id: RequestId
@@ -50,6 +62,11 @@ class SetTarget(WireModel):
     )
     mri: Vec3 | None = Field(
         default=None, description="a point in MRI, metres; snapped to the closest surface point"
+    )
+    proposal: Bool = Field(
+        default=False,
+        description="accept the target proposed from outside (3D Slicer) shown on the target "
+        "topic; only the lease holder may",
     )
 
 
@@ -167,6 +184,14 @@ class HoverHit(WireModel):
     spot: SurfaceSpot | None = None
 
 
+class TargetProposal(WireModel):
+    """A target proposed from outside the headset (3D Slicer), waiting for the lease holder."""
+
+    point: Vec3 = Field(description="MRI, metres, as proposed (snapped when accepted)")
+    source: str = Field(description="who proposed it, e.g. 'slicer:Fiducial'")
+    stamp: Stamp = Field(description="when it was proposed, daemon clock")
+
+
 class TargetMessage(TopicSample):
     type: Literal["target"] = "target"
     anatomy: str = Field(description="the surface the clicker's ray is cast against")
@@ -176,6 +201,9 @@ class TargetMessage(TopicSample):
     w_reason: str = Field(default="", description="why W <- MRI is not available")
     registration: str = Field(
         default="", description="source of the O_head <- MRI edge ('simulated_truth' when seeded)"
+    )
+    proposal: TargetProposal | None = Field(
+        default=None, description="a proposed target waiting for set_target with proposal"
     )
 
 
@@ -209,5 +237,6 @@ __all__ = [
     "SurfaceSpot",
     "TargetInfo",
     "TargetMessage",
+    "TargetProposal",
     "TargetState",
 ]

@@ -18,6 +18,7 @@ import pyigtl
 import pytest
 from pyigtl.messages import CRC64
 
+from clients.unity_stub.client import StubClient, StubError
 from server import transforms as tf
 from server.igtl import (
     HEADER,
@@ -241,3 +242,59 @@ async def test_a_peer_sending_garbage_is_closed_and_the_others_keep_streaming(
     got = await _read_messages(bridge.port, {"TRANSFORM"})
     assert any(r.device_name == "ClickerToTracker" for r in got)
     assert bridge.counters["refused"] >= 1
+
+
+async def test_a_point_from_slicer_becomes_the_target_only_by_the_lease_holder(
+    make_daemon: MakeDaemon,
+) -> None:
+    d, bridge = await _tracking_bridge(make_daemon)
+    nav = d.services["navigation"]
+    await until(lambda: nav.status().state == "ready", 30.0, "the anatomy")  # type: ignore[attr-defined]
+    client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=bridge.port)
+    try:
+        async with (
+            StubClient(port=d.port, name="op", role="operator") as op,
+            StubClient(port=d.port, name="other", role="operator") as other,
+        ):
+            targets = await op.subscribe("target")
+            # a point on the scalp's top in image coordinates (mm); the head mesh's own vertex
+            head = load_builtin("head")
+            top = head.vertices[int(np.argmax(head.vertices[:, 2]))]
+            client.send_message(
+                pyigtl.PointMessage(positions=[list(top * 1000.0)], device_name="Fiducial")
+            )
+            m = await targets.next(timeout=10.0)
+            while m.get("proposal") is None:
+                m = await targets.next(timeout=10.0)
+            assert m["proposal"]["source"] == "slicer:Fiducial"
+            np.testing.assert_allclose(m["proposal"]["point"], top, atol=1e-6)
+            assert m.get("target") is None  # nothing is set by the proposal itself
+            accept = {"type": "set_target", "proposal": True}
+            # not without the lease (the first operator got it at connect), not two ways at once
+            await op.request({"type": "release_lease"})
+            with pytest.raises(StubError) as e:
+                await op.request(accept)
+            assert e.value.code == "lease_held" and "nobody" in e.value.message
+            await other.request({"type": "take_lease"})
+            with pytest.raises(StubError) as e:
+                await op.request(accept)
+            assert e.value.code == "lease_held" and "other" in e.value.message
+            await other.request({"type": "release_lease"})
+            await op.request({"type": "take_lease"})
+            with pytest.raises(StubError) as e:
+                await op.request({**accept, "mri": [0.0, 0.0, 0.1]})
+            assert e.value.code == "invalid_message"
+            assert nav.targeting.target is None  # type: ignore[attr-defined]
+            r = await op.request(accept)
+            # the proposed point, snapped as an MRI target is (on the template head: the cortex)
+            assert r["target"]["source"] == "mri" and r["target"]["surface"] == "cortex"
+            np.testing.assert_allclose(r["target"]["requested"], top, atol=1e-6)
+            # taken: gone from the topic, and cannot be accepted twice
+            m = await targets.next(timeout=10.0)
+            while m.get("proposal") is not None:
+                m = await targets.next(timeout=10.0)
+            with pytest.raises(StubError) as e:
+                await op.request(accept)
+            assert e.value.code == "invalid_message" and "no target" in e.value.message
+    finally:
+        client.stop()

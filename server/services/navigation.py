@@ -71,6 +71,7 @@ from protocol.navigation import (
     SurfaceSpot,
     TargetInfo,
     TargetMessage,
+    TargetProposal,
     TargetState,
 )
 from server import transforms as tf
@@ -289,6 +290,7 @@ class NavigationService(Service):
         self._work = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="navigation")
         self._last_publish = -math.inf
         self._dirty = True
+        self.proposal: TargetProposal | None = None  # from outside (Slicer), for the lease holder
         self._blobs: dict[str, Blob] = {}
         self._transfers = itertools.count(1)
         self.counters = {
@@ -530,6 +532,7 @@ class NavigationService(Service):
                 w_available=T_W_MRI is not None,
                 w_reason=w_reason,
                 registration=self._registration_source(),
+                proposal=self.proposal,
             ),
         )
         if self._pose_changed or now - self._last_preview >= PREVIEW_PERIOD_S:
@@ -747,14 +750,39 @@ class NavigationService(Service):
             reply_to=req.id, target=self._target_info(None if T_W_MRI is None else T_W_MRI.T)
         )
 
+    def propose_target(self, point_mri: np.ndarray, source: str) -> None:
+        """A target proposed from outside the headset (the 3D Slicer bridge): shown on the
+        ``target`` topic; it becomes the target only by the lease holder's ``set_target`` with
+        ``proposal`` (the request rules of the protocol, whatever the proposal's origin)."""
+        ctx = self._ctx
+        assert ctx is not None
+        p = np.asarray(point_mri, dtype=np.float64)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise ValueError(f"a proposed target must be 3 finite coordinates, not {p!r}")
+        self.proposal = TargetProposal(point=_v3(p), source=source, stamp=ctx.clock())
+        self._dirty = True
+
     async def _on_set_target(self, req: Request[SetTarget]) -> TargetState:
         tg = self._require_targeting()
         assert self.scene is not None
         msg = req.msg
-        if (msg.name is None) == (msg.mri is None):
-            raise ProtocolError(ErrorCode.invalid_message, "give exactly one of 'name' and 'mri'")
+        if (msg.name is not None) + (msg.mri is not None) + msg.proposal != 1:
+            raise ProtocolError(
+                ErrorCode.invalid_message, "give exactly one of 'name', 'mri' and 'proposal'"
+            )
         change: Any
-        if msg.mri is not None:
+        accepted = self.proposal if msg.proposal else None
+        if msg.proposal:
+            if not req.session.has_lease:
+                raise ProtocolError(
+                    ErrorCode.lease_held,
+                    "accepting a proposed target needs the control lease, held by "
+                    f"{req.session.daemon.lease.describe_holder()}",
+                )
+            if accepted is None:
+                raise ProtocolError(ErrorCode.invalid_message, "no target has been proposed")
+            change = functools.partial(tg.set_mri, np.array(accepted.point))
+        elif msg.mri is not None:
             point = np.array(msg.mri)
             change = functools.partial(tg.set_mri, point)
         elif msg.name is not None and msg.name in NAMED_TARGETS:
@@ -778,6 +806,9 @@ class NavigationService(Service):
                 ErrorCode.invalid_message, f"{e}; targets here: {', '.join(known) or 'none'}"
             ) from None
         self._last_nudge = None
+        if accepted is not None and self.proposal is accepted:
+            self.proposal = None  # taken (a newer proposal stays pending)
+            self._dirty = True
         return self._state_reply(req)
 
     async def _on_clear_target(self, req: Request[ClearTarget]) -> TargetState:

@@ -242,6 +242,9 @@ class SlicerService(Service):
         self.proposal = Proposal(
             (float(p[0]), float(p[1]), float(p[2])), r.device_name, r.message_type, ctx.clock()
         )
+        nav = ctx.service("navigation")
+        if nav is not None and hasattr(nav, "propose_target"):
+            nav.propose_target(p, f"slicer:{r.device_name or r.message_type}")
         ctx.log.info(
             "target proposed from Slicer (%s %r): %s mm in MRI; the operator must confirm it",
             r.message_type,
