@@ -500,3 +500,44 @@ async def test_the_anatomy_arrives_as_one_triangle_list(make_daemon: MakeDaemon)
     head = np.array([[p.x, p.y, p.z] for p in tri.points[:100]])
     assert np.allclose(head, mesh.vertices[:100], atol=1e-12)  # metres, float64 on the wire
     assert np.array_equal(np.asarray(tri.indices[:300]), mesh.faces[:100].reshape(-1))
+
+
+async def test_the_target_and_the_clicker_ray_follow_navigation(make_daemon: MakeDaemon) -> None:
+    d = await make_daemon(
+        **{"devices.ndi.mode": "simulated"}, **FOXGLOVE, **{"services.foxglove.anatomy": "none"}
+    )
+    fox = _service(d)
+    nav: Any = d.services["navigation"]
+    await until(lambda: nav.status().state == "ready", 30.0, "the anatomy")
+    await until(lambda: nav.probe_ray() is not None, 15.0, "the clicker's ray")
+    async with WsClient.connect(fox.port) as c:
+        await c.wait_channels("/scene")
+        await c.subscribe("/scene")
+
+        def entity(name: str) -> Any:
+            def has(m: Any) -> bool:
+                return any(e.id == name for e in m.entities)
+
+            return has
+
+        up = await c.message("/scene", timeout=20.0, where=entity("clicker_ray"))
+        (ray,) = [e for e in up.entities if e.id == "clicker_ray"]
+        assert ray.frame_id == "MRI"
+        origin, direction, _ = nav.probe_ray()  # a later reading: within the tracker noise
+        (line,) = ray.lines
+        a, b = ([q.x, q.y, q.z] for q in line.points)
+        assert np.allclose(a, origin, atol=5e-3)
+        assert np.allclose(
+            np.subtract(b, a) / np.linalg.norm(np.subtract(b, a)), direction, atol=0.02
+        )
+        # a target set over the protocol appears where the frame graph has it
+        from clients.unity_stub.client import StubClient
+
+        async with StubClient(port=d.port, name="op", role="operator") as op:
+            await op.request({"type": "set_target", "name": "M1_hand_left"})
+        up = await c.message("/scene", timeout=20.0, where=entity("target"))
+        (tg,) = [e for e in up.entities if e.id == "target"]
+        T = d.frames.get("MRI", "instrument_target").T
+        pos = tg.spheres[0].pose.position
+        assert tg.frame_id == "MRI"
+        assert np.allclose([pos.x, pos.y, pos.z], T[:3, 3], atol=1e-9)

@@ -9,6 +9,7 @@ perfect calibration.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import re
 from collections.abc import AsyncIterator
@@ -17,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from foxglove.messages import SceneUpdate
 
 from clients.unity_stub import motion, planning
 from clients.unity_stub.client import StubError
@@ -28,9 +30,11 @@ from server.navigation.mesh import make_mesh
 from server.planning.primitives import ellipsoid_mesh
 from server.services.base import Service, ServiceContext, ServiceStatus
 from server.services.execution import ExecutionService
+from server.services.foxglove import FoxgloveConfig, FoxgloveService
 from server.services.hmd import HmdService
 from server.services.planning import PlanningService, PlanningServiceConfig
 from tests import robot_rig as rig
+from tests.test_foxglove_view import decoder
 from tests.waiting import until
 
 pytestmark = pytest.mark.timeout(120)
@@ -48,6 +52,14 @@ def pose_msg(T: np.ndarray, frame: str = "robot_base") -> dict[str, Any]:
 
 def matrix(pa: dict[str, Any]) -> np.ndarray:
     return tf.from_pos_quat(pa["p"], pa["q"])
+
+
+def scene_decoder() -> Any:
+    """A protobuf class for ``foxglove.SceneUpdate`` from the schema the SDK advertises."""
+    schema = SceneUpdate.get_schema()
+    data = base64.b64encode(schema.data).decode()
+    enc = {"encoding": "protobuf", "schemaEncoding": "protobuf"}
+    return decoder({**enc, "schema": data, "schemaName": schema.name})
 
 
 def calibrate_from_truth(d: Daemon, *, patient: bool = False) -> None:
@@ -104,7 +116,8 @@ async def test_the_navigation_target_is_planned_with_navigations_anatomy_and_coi
     )
     nav = NavigationStandIn(T_mri_target)
     plan_svc = PlanningService(PlanningServiceConfig())
-    services = (HmdService(), ExecutionService(), nav, plan_svc)
+    fox = FoxgloveService(FoxgloveConfig(enabled=True, port=0, anatomy="none"))
+    services = (HmdService(), ExecutionService(), nav, plan_svc, fox)
     async with daemon_with(tmp_path, *services) as d, rig.operator(d.port) as op:
         # without the registration chain the anatomy cannot be placed, nor the target
         with pytest.raises(StubError) as e:
@@ -119,6 +132,12 @@ async def test_the_navigation_target_is_planned_with_navigations_anatomy_and_coi
             matrix(preview["samples"][-1]["tcp"]), matrix(preview["target"]), atol=1e-6
         )
         assert preview["procedure"] == "tms"
+        # the Foxglove view draws the preview's TCP path (what a /scene subscriber gets)
+        fox.follow_pipelines()
+        drawn = scene_decoder().FromString(fox._entities["trajectory"])  # type: ignore[attr-defined]
+        (line,) = drawn.entities[0].lines
+        tcp = np.array([s["tcp"]["p"] for s in preview["samples"]])
+        np.testing.assert_allclose([[p.x, p.y, p.z] for p in line.points], tcp, atol=1e-12)
         anatomy = next(c for c in preview["clearances"] if c["obstacle"] == "anatomy")
         assert anatomy["distance_m"] < 0.01  # the coil ends on the scalp
         assert "navigation anatomy" in plan_svc.status().detail

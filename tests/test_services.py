@@ -213,7 +213,8 @@ async def test_services_start_after_devices_stop_before_and_appear_in_status(
         async with StubClient(port=d.port) as c:
             sub = await c.subscribe("status")
             st = await sub.next()
-        assert [s["name"] for s in st["services"]] == ["recorder", "workers", "store"]
+        names = [s["name"] for s in st["services"]]
+        assert names == ["recorder", "workers", "store", "recording"]
         assert st["services"][0]["state"] == "serving" and st["services"][0]["ok"] is True
         assert st["unix_time"] > 1e9 and st["server_time"] > 0
     finally:
@@ -228,7 +229,7 @@ async def test_a_service_that_fails_to_start_reports_its_root_cause(
     with caplog.at_level(logging.INFO, logger="ramsd"):
         d = await _daemon(tmp_path, Recorder("reply", fail_start=True))
     try:
-        health, _workers, _store = d.service_health()
+        health, _workers, _store, _recording = d.service_health()
         assert health.state == "unavailable" and not health.ok
         assert "could not bind 0.0.0.0:30200" in health.detail
         assert "address in use" in health.detail

@@ -13,7 +13,7 @@ rams-stub console                      one session, commands typed by hand (leas
                                        plan, edit, cancel, confirm, stop, status, quit)
 rams-stub target --name M1_hand_left   set the target (or --mri X Y Z, --clear); --watch
                                        then prints the target topic
-rams-stub mesh head --out head.obj     download a mesh (bulk lane), check it, write OBJ/NPZ
+rams-stub mesh head --out head.obj     download a mesh (bulk lane), check it, write OBJ
 rams-stub sim-clicker --aim X Y Z --script press:0.15
                                        simulated mode: point the clicker, play gestures
 rams-stub calibrate hmd|pivot|register|robot
@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     tg.add_argument("--watch", action="store_true", help="then print target samples")
     me = sub.add_parser("mesh", help="download a mesh: head, cortex, femur, anatomy, instrument")
     me.add_argument("mesh")
-    me.add_argument("--out", default=None, help=".obj (Unity-ready on import) or .npz")
+    me.add_argument("--out", default=None, help="an .obj file (Unity-ready on import)")
     sc = sub.add_parser("sim-clicker", help="simulated mode: point the clicker, play gestures")
     sc.add_argument("--aim", nargs=3, type=float, metavar="M", help="MRI point, metres")
     sc.add_argument("--standoff", type=float, default=0.05, help="tip to the point, metres")
@@ -538,18 +538,12 @@ async def cmd_mesh(args: argparse.Namespace) -> int:
 
 
 def _write_mesh(path: str, mesh: Any) -> None:
-    if path.endswith(".npz"):
-        import numpy as np
-
-        np.savez_compressed(path, vertices=mesh.vertices, normals=mesh.normals, faces=mesh.faces)
-        return
     with open(path, "w") as f:  # OBJ: 1-based indices, right-handed, counter-clockwise
         f.write(f"# ramsd mesh {mesh.info['mesh']}, frame {mesh.info['frame']}, metres\n")
-        f.writelines(f"v {x:.7g} {y:.7g} {z:.7g}\n" for x, y, z in mesh.vertices.tolist())
-        f.writelines(f"vn {x:.6g} {y:.6g} {z:.6g}\n" for x, y, z in mesh.normals.tolist())
+        f.writelines(f"v {x:.7g} {y:.7g} {z:.7g}\n" for x, y, z in mesh.vertices)
+        f.writelines(f"vn {x:.6g} {y:.6g} {z:.6g}\n" for x, y, z in mesh.normals)
         f.writelines(
-            f"f {a + 1}//{a + 1} {b + 1}//{b + 1} {c + 1}//{c + 1}\n"
-            for a, b, c in mesh.faces.tolist()
+            f"f {a + 1}//{a + 1} {b + 1}//{b + 1} {c + 1}//{c + 1}\n" for a, b, c in mesh.faces
         )
 
 

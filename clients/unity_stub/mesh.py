@@ -10,7 +10,10 @@ is binary; with JSON it is base64url text (``-`` and ``_``, padded).
 
     dl = MeshDownload(client)
     mesh = await dl.get("head")
-    mesh.vertices, mesh.normals, mesh.faces   # numpy arrays (N, 3), (N, 3), (M, 3)
+    mesh.vertices, mesh.normals, mesh.faces   # lists of 3-tuples: (N, 3), (N, 3), (M, 3)
+
+Standard library only (``array``), as the rest of the stub: a Unity client reads the same bytes
+straight into its vertex and index buffers.
 """
 
 from __future__ import annotations
@@ -18,12 +21,15 @@ from __future__ import annotations
 import asyncio
 import base64
 import hashlib
+import sys
+from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from clients.unity_stub.client import StubClient
+
+Triple = tuple[float, float, float]
+Face = tuple[int, int, int]
 
 
 class MeshError(Exception):
@@ -34,9 +40,9 @@ class MeshError(Exception):
 class ReceivedMesh:
     info: dict[str, Any]
     blob: bytes
-    vertices: np.ndarray  # (N, 3) float32, metres
-    normals: np.ndarray  # (N, 3) float32, unit
-    faces: np.ndarray  # (M, 3) uint32
+    vertices: list[Triple]  # (N, 3) float32 values, metres
+    normals: list[Triple]  # (N, 3) float32 values, unit
+    faces: list[Face]  # (M, 3) uint32
 
 
 def unpack(info: dict[str, Any], blob: bytes) -> ReceivedMesh:
@@ -46,10 +52,26 @@ def unpack(info: dict[str, Any], blob: bytes) -> ReceivedMesh:
         raise MeshError(f"blob of {len(blob)} bytes for {n} vertices and {m} faces")
     if hashlib.sha256(blob).hexdigest() != info["sha256"]:
         raise MeshError("SHA-256 of the reassembled blob differs from mesh_info's")
-    v = np.frombuffer(blob, dtype="<f4", count=3 * n).reshape(n, 3)
-    nrm = np.frombuffer(blob, dtype="<f4", count=3 * n, offset=12 * n).reshape(n, 3)
-    f = np.frombuffer(blob, dtype="<u4", count=3 * m, offset=24 * n).reshape(m, 3)
-    return ReceivedMesh(info, blob, v, nrm, f)
+    v = _little("f", blob[: 12 * n])
+    nrm = _little("f", blob[12 * n : 24 * n])
+    f = _little("I", blob[24 * n :])
+    return ReceivedMesh(info, blob, _triples(v), _triples(nrm), _triples(f))
+
+
+def _little(code: str, data: bytes) -> array[Any]:
+    """Little-endian float32 (``f``) or uint32 (``I``) values."""
+    a = array(code)
+    if a.itemsize != 4:
+        raise MeshError(f"this platform's array({code!r}) is not 4 bytes")
+    a.frombytes(data)
+    if sys.byteorder == "big":
+        a.byteswap()
+    return a
+
+
+def _triples(a: array[Any]) -> list[Any]:
+    it = iter(a.tolist())
+    return list(zip(it, it, it, strict=True))
 
 
 @dataclass

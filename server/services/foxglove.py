@@ -44,7 +44,7 @@ import json
 import math
 import time
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -445,6 +445,7 @@ class FoxgloveService(Service):
         self._unsubscribe: Callable[[], None] | None = None
         self._health: dict[str, tuple[str, bool]] = {}
         self._last_joint_stamp = -math.inf
+        self._followed: dict[str, Hashable | None] = {}  # entity -> the pipeline state last drawn
         self._quat = QuatCache()
         self._unix_offset = 0.0
         self.port = 0
@@ -584,6 +585,8 @@ class FoxgloveService(Service):
                     joint_states(snap.q, snap.torque, self._unix(st.stamp)), log_time=log_time
                 )
                 self.counters["joint_states"] += 1
+        if self._scene is not None and self._scene.has_sinks():
+            self.follow_pipelines()
         self.counters["ticks"] += 1
         self.tick_last_s = time.perf_counter() - t0
         self.tick_max_s = max(self.tick_max_s, self.tick_last_s)
@@ -678,6 +681,46 @@ class FoxgloveService(Service):
         except Exception:
             ctx.log.exception("foxglove: could not prepare the anatomy mesh; sending none")
             return None
+
+    def follow_pipelines(self) -> None:
+        """Draw what the pipelines hold now, each entity only when its state changed: the
+        instrument target (``MRI <- instrument_target``), the clicker's probe ray (navigation),
+        the latest placement preview's TCP path (planning)."""
+        ctx = self._ctx
+        assert ctx is not None
+        e = ctx.frames.edge("MRI", "instrument_target")
+        if e is None:
+            self._follow("target", None, lambda: None)
+        else:
+            T = np.asarray(e.T)
+            self._follow("target", T.tobytes(), lambda: self.show_target(T, "MRI"))
+        nav: Any = ctx.service("navigation")
+        ray = nav.probe_ray() if nav is not None and hasattr(nav, "probe_ray") else None
+        if ray is not None:
+            origin, direction, length = ray
+            self._follow(
+                "clicker_ray",
+                (tuple(np.round(origin, 4)), tuple(np.round(direction, 3))),
+                lambda: self.show_clicker_ray(origin, direction, length, "MRI"),
+            )
+        else:
+            self._follow("clicker_ray", None, lambda: None)
+        plan: Any = ctx.service("planning")
+        pv = getattr(plan, "latest_preview", None) if plan is not None else None
+        if pv is not None:
+            pts = np.array([s.tcp.p for s in pv.samples], dtype=np.float64)
+            self._follow("trajectory", pv.plan_id, lambda: self.show_trajectory(pts))
+
+    def _follow(self, entity: str, state: Hashable | None, draw: Callable[[], None]) -> None:
+        """Draw ``entity`` when its ``state`` (a comparable key) changed; clear it on None."""
+        if entity in self._followed and self._followed[entity] == state:
+            return
+        self._followed[entity] = state
+        if state is None:
+            if entity in self._entities:
+                self.clear(entity)
+        else:
+            draw()
 
     def _show(self, entity_id: str, entity: SceneEntity) -> None:
         assert self._scene is not None

@@ -438,6 +438,19 @@ class NavigationService(Service):
         return "" if e is None else e.source
 
     # -- the probe ray ---------------------------------------------------------------------------
+    def probe_ray(self) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """The probe ray now, for display: origin and unit direction in MRI and its length (to
+        the hit, else ``max_ray_m``); None when there is none (not tracked, no registration)."""
+        if self._ctx is None:
+            return None
+        probe = self._probe()
+        if isinstance(probe, str):
+            return None
+        origin, direction, _ = probe
+        hit = self.targeting.hit if self.targeting is not None else None
+        length = hit.distance if isinstance(hit, RayHit) else self.config.max_ray_m
+        return origin, direction, float(length)
+
     def _probe(self) -> tuple[np.ndarray, np.ndarray, tuple[float, float]] | str:
         """Origin and direction of the probe ray in MRI and the stamps behind it, or why not."""
         ctx = self._ctx

@@ -577,6 +577,7 @@ class PlanningService(Service):
         self._warm: asyncio.Task[None] | None = None
         self.counters = _Counters()
         self.last_error = ""
+        self.latest_preview: TrajectoryPreview | None = None  # the newest sent (for display)
 
     def __repr__(self) -> str:
         job = "" if self._job is None else f" job={self._job.request}#{self._job.request_id}"
@@ -931,7 +932,7 @@ class PlanningService(Service):
             self._owned.popitem(last=False)
         self.counters.previews += 1
         self._publish(job, "previewed", plan_id=plan.plan_id)
-        return result.preview.model_copy(
+        self.latest_preview = result.preview.model_copy(
             update={
                 "plan_id": plan.plan_id,
                 "lease_generation": ctx.lease.generation,
@@ -939,6 +940,7 @@ class PlanningService(Service):
                 "supersedes": old,
             }
         )
+        return self.latest_preview
 
     # -- requests ------------------------------------------------------------------------------
     async def _on_plan_request(self, req: Request[PlanRequest]) -> TrajectoryPreview:
