@@ -88,12 +88,14 @@ def bench_codec(n: int) -> dict[str, dict[str, float]]:
     return out
 
 
-def start_daemon() -> tuple[subprocess.Popen[str], int]:
+def start_daemon(sets: list[str]) -> tuple[subprocess.Popen[str], int]:
     cmd = [
         sys.executable, "-m", "server", "--port", "0", "--data-dir", "/tmp/ramsd-bench",
         "--set", "devices.ndi.mode=off", "--set", "devices.iiwa.mode=off",
         "--set", "devices.clicker.mode=off",
     ]  # fmt: skip
+    for kv in sets:
+        cmd += ["--set", kv]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
     assert proc.stderr is not None
@@ -210,6 +212,13 @@ def main() -> int:
         default="packed",
         help="the headset's hand form: packed (1.6, what a headset sends) or joints (1.0)",
     )
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a daemon config override, e.g. recording.enabled=false (repeatable)",
+    )
     args = ap.parse_args()
     seconds = args.seconds or (5.0 if args.quick else 20.0)
 
@@ -220,7 +229,7 @@ def main() -> int:
         figs = f"{f['encode_us']:>11.1f}{f['decode_us']:>11.1f}{f['total_us']:>10.1f}"
         print(f"  {enc:<9}{f['bytes']:>7}{figs}")
 
-    proc, port = start_daemon()
+    proc, port = start_daemon(args.set)
     try:
         ready = mp.Event()
         sent = mp.Array("d", int(seconds * 60), lock=False)
