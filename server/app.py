@@ -522,13 +522,17 @@ class Daemon:
                 )
             )
         pool = self.pool.status()
+        starting = pool["starting"] and pool["alive"] < pool["size"]
         out.append(
             ServiceHealth(
                 name="workers",
-                state="running" if self.pool.started else "not started",
-                ok=pool["alive"] == pool["size"] or not self.pool.started,
-                detail=f"{pool['alive']}/{pool['size']} processes, {pool['busy']} busy, "
-                f"{pool['queued']} queued",
+                state=("starting" if starting else "running")
+                if self.pool.started
+                else "not started",
+                ok=pool["alive"] + pool["starting"] == pool["size"] or not self.pool.started,
+                detail=f"{pool['alive']}/{pool['size']} processes"
+                + (f" ({pool['starting']} starting)" if pool["starting"] else "")
+                + f", {pool['busy']} busy, {pool['queued']} queued",
                 counters={k: int(v) for k, v in pool.items() if isinstance(v, int)},
             )
         )

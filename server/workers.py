@@ -207,6 +207,7 @@ class _Slot:
         self.conn: Connection | None = None
         self.job: _Job | None = None  # guarded by the pool's lock
         self.killed = False  # a kill was sent to this process (guarded by the pool's lock)
+        self.starting = False  # a process is being spawned (importing its preload)
         self.thread = threading.Thread(target=self._main, name=f"ramsd-worker-{index}", daemon=True)
 
     @property
@@ -214,6 +215,13 @@ class _Slot:
         return None if self.proc is None else self.proc.pid
 
     def _spawn(self) -> None:
+        self.starting = True
+        try:
+            self._spawn_one()
+        finally:
+            self.starting = False
+
+    def _spawn_one(self) -> None:
         pool = self.pool
         parent, child = pool._ctx.Pipe(duplex=True)
         proc = pool._ctx.Process(
@@ -586,6 +594,7 @@ class WorkerPool:
             return {
                 "size": self.size,
                 "alive": sum(1 for slot in self._slots if slot.pid is not None),
+                "starting": sum(1 for slot in self._slots if slot.starting and slot.pid is None),
                 "busy": s.busy,
                 "queued": s.queued,
                 "max_queue": self.max_queue,

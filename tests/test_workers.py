@@ -28,6 +28,7 @@ from server.workers import (
     WorkerTimeout,
     report_progress,
 )
+from tests.waiting import until
 
 PRELOAD = ("tests.test_workers",)  # the jobs below live here: warm it so jobs start at once
 
@@ -337,3 +338,17 @@ async def test_pings_are_answered_within_5_ms_while_jobs_spin_and_crash() -> Non
                 break
     figures = [f"p99 {p * 1e3:.2f} ms, max {m * 1e3:.2f} ms, n={n}" for p, m, n in runs]
     assert min(p for p, _, _ in runs) < 5e-3, f"ping round trips per run: {figures}"
+
+
+async def test_workers_being_spawned_count_as_starting_not_dead() -> None:
+    pool = WorkerPool(size=2, preload=PRELOAD)
+    starting = asyncio.create_task(pool.start())
+    try:
+        await until(lambda: pool.status()["starting"] == 2, 10.0, "the spawns to begin")
+        assert pool.status()["alive"] == 0  # nothing ready yet, and nothing dead either
+        await starting
+        st = pool.status()
+        assert (st["alive"], st["starting"]) == (2, 0)
+    finally:
+        await starting
+        await pool.close()
