@@ -13,10 +13,12 @@ keys refused); ``enabled = false`` leaves it out.
 from __future__ import annotations
 
 import abc
+import asyncio
+import contextlib
 import logging
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -96,3 +98,39 @@ class Service(abc.ABC):
     @abc.abstractmethod
     def status(self) -> ServiceStatus:
         """Current health. Cheap: called about once a second."""
+
+
+T = TypeVar("T")
+
+
+class PoolOnce(Generic[T]):
+    """A value computed once in the worker pool on first demand (e.g. a mesh packed for a
+    viewer) and shared by every awaiter; ``None`` when the job failed (logged once, as
+    ``what``). ``cancel`` at the service's stop."""
+
+    def __init__(self, what: str, timeout: float = 60.0) -> None:
+        self.what = what
+        self.timeout = timeout
+        self._task: asyncio.Task[T | None] | None = None
+
+    async def get(self, ctx: ServiceContext, fn: Callable[..., T], *args: Any) -> T | None:
+        if self._task is None:
+            self._task = asyncio.create_task(self._run(ctx, fn, args), name=self.what)
+        return await asyncio.shield(self._task)
+
+    async def _run(
+        self, ctx: ServiceContext, fn: Callable[..., T], args: tuple[Any, ...]
+    ) -> T | None:
+        try:
+            pool = await ctx.start_pool() if ctx.start_pool is not None else ctx.pool
+            return await pool.run(fn, *args, timeout=self.timeout)
+        except Exception:
+            ctx.log.exception("could not prepare %s; sending none", self.what)
+            return None
+
+    async def cancel(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task

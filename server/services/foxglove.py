@@ -91,7 +91,7 @@ from server.events import (
     MarkerLost,
 )
 from server.frames import Edge
-from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
+from server.services.base import PoolOnce, Service, ServiceConfig, ServiceContext, ServiceStatus
 
 URDF_FILE = (
     Path(__file__).resolve().parents[2] / "devices" / "iiwa" / "description" / "lbr_iiwa7_r800.urdf"
@@ -439,7 +439,7 @@ class FoxgloveService(Service):
         self._urdf = b""
         self._subs: set[tuple[int, str]] = set()
         self._entities: dict[str, bytes] = {}  # hook entities, re-sent to new /scene subscribers
-        self._mesh_task: asyncio.Task[bytes | None] | None = None
+        self._mesh: PoolOnce[bytes] = PoolOnce("the Foxglove anatomy mesh")
         self._scene_tasks: set[asyncio.Task[None]] = set()
         self._tasks: list[asyncio.Task[None]] = []
         self._unsubscribe: Callable[[], None] | None = None
@@ -496,7 +496,7 @@ class FoxgloveService(Service):
         if self._unsubscribe is not None:
             self._unsubscribe()
             self._unsubscribe = None
-        tasks = [*self._tasks, *self._scene_tasks, *([self._mesh_task] if self._mesh_task else [])]
+        tasks = [*self._tasks, *self._scene_tasks]
         for t in tasks:
             t.cancel()
         for t in tasks:
@@ -504,7 +504,7 @@ class FoxgloveService(Service):
                 await t
         self._tasks = []
         self._scene_tasks.clear()
-        self._mesh_task = None
+        await self._mesh.cancel()
         if self._server is not None:
             server, self._server = self._server, None
             await asyncio.to_thread(server.stop)
@@ -667,20 +667,11 @@ class FoxgloveService(Service):
     async def _anatomy(self) -> bytes | None:
         if self.config.anatomy == "none":
             return None
-        if self._mesh_task is None:
-            self._mesh_task = asyncio.create_task(self._pack_mesh())
-        return await asyncio.shield(self._mesh_task)
-
-    async def _pack_mesh(self) -> bytes | None:
         ctx = self._ctx
         assert ctx is not None
-        try:
-            pool = await ctx.start_pool() if ctx.start_pool is not None else ctx.pool
-            unix_s = self._unix(ctx.clock())
-            return await pool.run(anatomy_scene, self.config.anatomy, unix_s, timeout=60.0)
-        except Exception:
-            ctx.log.exception("foxglove: could not prepare the anatomy mesh; sending none")
-            return None
+        return await self._mesh.get(
+            ctx, anatomy_scene, self.config.anatomy, self._unix(ctx.clock())
+        )
 
     def follow_pipelines(self) -> None:
         """Draw what the pipelines hold now, each entity only when its state changed: the

@@ -49,7 +49,7 @@ from server.igtl import (
     status_message,
     transform_message,
 )
-from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
+from server.services.base import PoolOnce, Service, ServiceConfig, ServiceContext, ServiceStatus
 
 DEFAULT_TRANSFORMS: dict[str, tuple[str, str]] = {
     # name: (target frame, source frame); the matrix maps source coordinates into target ones
@@ -127,8 +127,7 @@ class SlicerService(Service):
         self._server: asyncio.Server | None = None
         self._peers: set[_Peer] = set()
         self._tasks: list[asyncio.Task[None]] = []
-        self._mesh: bytes | None = None
-        self._mesh_task: asyncio.Task[bytes | None] | None = None
+        self._mesh: PoolOnce[bytes] = PoolOnce("the Slicer anatomy mesh")
         self.port = 0
         self.proposal: Proposal | None = None
         self.counters = {
@@ -163,6 +162,7 @@ class SlicerService(Service):
             with contextlib.suppress(asyncio.CancelledError):
                 await t
         self._tasks = []
+        await self._mesh.cancel()
         if self._server is not None:
             self._server.close()
         for p in list(self._peers):
@@ -327,20 +327,10 @@ class SlicerService(Service):
         """The anatomy as POLYDATA, packed once in the worker pool (None: not configured)."""
         if self.config.anatomy == "none":
             return None
-        if self._mesh_task is None:
-            self._mesh_task = asyncio.create_task(self._pack_mesh())
-        return await asyncio.shield(self._mesh_task)
-
-    async def _pack_mesh(self) -> bytes | None:
         ctx = self._ctx
         assert ctx is not None
-        try:
-            pool = await ctx.start_pool() if ctx.start_pool is not None else ctx.pool
-            stamp = self._unix(ctx.clock())
-            return await pool.run(anatomy_polydata, self.config.anatomy, stamp, timeout=60.0)
-        except Exception:
-            ctx.log.exception("slicer: could not prepare the anatomy mesh; sending none")
-            return None
+        stamp = self._unix(ctx.clock())
+        return await self._mesh.get(ctx, anatomy_polydata, self.config.anatomy, stamp)
 
 
 def anatomy_polydata(name: str, unix_time: float) -> bytes:
