@@ -7,7 +7,10 @@
    write to the frame's arrival at each subscriber's socket (the clients' own decoding is left
    out: it is the client's cost, not the daemon's). Daemon, publisher and subscribers run in three
    processes on the shared CLOCK_MONOTONIC. Budget: p99 < 1 ms, and msgpack encode + decode at
-   most JSON's time.
+   most JSON's time;
+3. the same run against the peer, a bare relay (decode once, re-encode once, write to each tap,
+   no validation or sessions): the machine's own floor for the path (kernel loopback sends and
+   process wake-ups), and the daemon's p99 as a ratio of it.
 
     python bench/protocol_bench.py [--quick] [--clients 8] [--seconds 20]
 
@@ -22,6 +25,7 @@ import json
 import multiprocessing as mp
 import os
 import re
+import socket
 import statistics
 import subprocess
 import sys
@@ -137,6 +141,81 @@ def publisher(port: int, seconds: float, ready: Any, sent: Any, packed: bool) ->
     uvloop.run(run())
 
 
+def relay(port_out: Any) -> None:
+    """The peer: the least a correct server must do on this path, on the same machine. It
+    reads the publisher's frames, decodes each JSON payload once, re-encodes it once as msgpack,
+    and writes the right one to each subscriber (TCP_NODELAY, uvloop, one process). No
+    validation, no sessions, no topics: its latency is this machine's floor for the path."""
+    import msgpack
+    import uvloop
+
+    from protocol.framing import FrameDecoder
+
+    async def run() -> None:
+        subs: list[tuple[asyncio.WriteTransport, bool]] = []
+
+        class Conn(asyncio.Protocol):
+            def __init__(self) -> None:
+                self.dec = FrameDecoder(1 << 24)
+                self.role: str | None = None
+                self.transport: asyncio.WriteTransport | None = None
+
+            def connection_made(self, transport: Any) -> None:
+                self.transport = transport
+                sock = transport.get_extra_info("socket")
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+            def data_received(self, data: bytes) -> None:
+                for payload in self.dec.feed(data):
+                    if self.role is None:
+                        hello = json.loads(payload)
+                        self.role = hello.get("role", "viewer")
+                        if self.role == "viewer":
+                            assert self.transport is not None
+                            subs.append((self.transport, hello["encodings"][0] == "msgpack"))
+                        continue
+                    if self.role != "operator":
+                        continue  # the taps' subscribe request
+                    msg = json.loads(payload)
+                    if msg.get("type") != "hmd_pose":
+                        continue
+                    msg["type"] = "hmd"
+                    js = json.dumps(msg).encode()
+                    mp_ = msgpack.packb(msg)
+                    frames = (len(js).to_bytes(4, "big") + js, len(mp_).to_bytes(4, "big") + mp_)
+                    for t, is_mp in subs:
+                        t.write(frames[is_mp])
+
+        loop = asyncio.get_running_loop()
+        server = await loop.create_server(Conn, "127.0.0.1", 0)
+        port_out.value = server.sockets[0].getsockname()[1]
+        await asyncio.Event().wait()
+
+    uvloop.run(run())
+
+
+def raw_publisher(port: int, seconds: float, ready: Any, sent: Any, packed: bool) -> None:
+    """The publisher of the relay run: the same frames as ``publisher``, on a bare socket."""
+    s = socket.create_connection(("127.0.0.1", port))
+    s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    hello = json.dumps({"type": "hello", "role": "operator", "encodings": ["json"]}).encode()
+    s.sendall(len(hello).to_bytes(4, "big") + hello)
+    frames = []
+    for i, msg in enumerate(scenario("reach-in", 60.0, seconds, packed=packed)):
+        msg["stamp"] = float(i)
+        payload = json.dumps(msg).encode()
+        frames.append(len(payload).to_bytes(4, "big") + payload)
+    ready.wait()
+    period = 1 / 60
+    t_start = time.monotonic()
+    for i, data in enumerate(frames[: len(sent)]):
+        sent[i] = time.monotonic()
+        s.sendall(data)
+        time.sleep(max(0.0, t_start + (i + 1) * period - time.monotonic()))
+    time.sleep(0.3)
+    s.close()
+
+
 async def subscribers(port: int, n: int, seconds: float, ready: Any) -> list[tuple[int, float]]:
     """n clients; each frame is timestamped on arrival, decoded only after the run."""
     from protocol.framing import FrameDecoder
@@ -199,6 +278,19 @@ def pct(xs: list[float], p: float) -> float:
     return xs[min(len(xs) - 1, int(p / 100 * len(xs)))]
 
 
+def fan_out(port: int, pub_fn: Any, clients: int, seconds: float, packed: bool) -> list[float]:
+    """Latencies (s) of one run: ``pub_fn`` streams at 60 Hz, ``clients`` taps receive."""
+    ready = mp.Event()
+    sent = mp.Array("d", int(seconds * 60), lock=False)
+    pub = mp.Process(target=pub_fn, args=(port, seconds, ready, sent, packed))
+    pub.start()
+    import uvloop
+
+    got = uvloop.run(subscribers(port, clients, seconds, ready))
+    pub.join(timeout=30)
+    return [t - sent[i] for i, t in got if i < len(sent) and sent[i] > 0]
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -229,21 +321,23 @@ def main() -> int:
         figs = f"{f['encode_us']:>11.1f}{f['decode_us']:>11.1f}{f['total_us']:>10.1f}"
         print(f"  {enc:<9}{f['bytes']:>7}{figs}")
 
+    packed = args.hands == "packed"
     proc, port = start_daemon(args.set)
     try:
-        ready = mp.Event()
-        sent = mp.Array("d", int(seconds * 60), lock=False)
-        packed = args.hands == "packed"
-        pub = mp.Process(target=publisher, args=(port, seconds, ready, sent, packed))
-        pub.start()
-        import uvloop
-
-        got = uvloop.run(subscribers(port, args.clients, seconds, ready))
-        pub.join(timeout=30)
-        lat = [t - sent[i] for i, t in got if i < len(sent) and sent[i] > 0]
+        lat = fan_out(port, publisher, args.clients, seconds, packed)
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+    peer_port = mp.Value("i", 0)
+    peer = mp.Process(target=relay, args=(peer_port,), daemon=True)
+    peer.start()
+    try:
+        while peer_port.value == 0:
+            time.sleep(0.01)
+        peer_lat = fan_out(peer_port.value, raw_publisher, args.clients, seconds, packed)
+    finally:
+        peer.terminate()
+        peer.join(timeout=10)
     expected = int(seconds * 60) * args.clients
     p50, p99 = pct(lat, 50) * 1e3, pct(lat, 99) * 1e3
     print(
@@ -252,6 +346,11 @@ def main() -> int:
     )
     print(f"  samples received {len(lat)} of ~{expected}")
     print(f"  publish->receipt p50 {p50:.3f} ms   p99 {p99:.3f} ms   max {max(lat) * 1e3:.3f} ms")
+    peer50, peer99 = pct(peer_lat, 50) * 1e3, pct(peer_lat, 99) * 1e3
+    print(
+        f"  peer (a bare relay: decode once, re-encode once, write; no validation) "
+        f"p50 {peer50:.3f} ms   p99 {peer99:.3f} ms: this machine's floor for the path"
+    )
     print(f"  budget p99 < {BUDGET_P99_MS} ms")
     codec_ratio = codec_figs["msgpack"]["total_us"] / codec_figs["json"]["total_us"]
     print(f"  msgpack / json codec time {codec_ratio:.2f} (budget <= 1)")
@@ -271,8 +370,11 @@ def main() -> int:
         "fanout_mean_ms": round(statistics.fmean(lat) * 1e3, 3),
         "received": len(lat),
         "expected": expected,
+        "peer": "bare uvloop relay (decode once, re-encode once, write)",
+        "peer_p50_ms": round(peer50, 3),
+        "peer_p99_ms": round(peer99, 3),
         "budget": {"fanout_p99_ms": BUDGET_P99_MS, "msgpack_vs_json": 1.0},
-        "ratio": round(p99 / BUDGET_P99_MS, 3),
+        "ratio": round(p99 / peer99, 3),
     }
     print(json.dumps(result))
     return 0
