@@ -34,9 +34,11 @@ from tests.waiting import until
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.asyncio(loop_scope="module")]
 
-# the planner's own stand-in scene (its scenario's pose, no registration chain): navigation off
+# the planner's own stand-in scene at its scenario's pose (the targets below are made for it),
+# whatever registration chain the calibration service seeds: navigation off
 STAND_IN = {
     "services.planning.scenario_meshes": "stand_in",
+    "services.planning.anatomy_placement": "scenario",
     "services.planning.warm_up": True,
     "services.navigation.enabled": False,
 }

@@ -222,3 +222,30 @@ def test_a_set_flag_stops_the_planner_inside_plan_job(tmp_path: Path) -> None:
         np.testing.assert_allclose(result.plan.trajectory.positions[0], q_left, atol=1e-12)
     finally:
         flags.close()
+
+
+async def test_a_replaced_scene_file_stays_until_the_jobs_using_it_end(tmp_path: Path) -> None:
+    """A worker that has not cached a scene reads its file: replacing the scene while a job
+    is queued or running must not delete the file under it."""
+    from server.services.planning import PlanningService, _Scene
+
+    svc = PlanningService()
+    old = tmp_path / "tms-1.pickle"
+    old.write_bytes(b"scene")
+    scene = _Scene(SceneFile("tms-1", str(old)), "tms", None, "test", 0)
+    started, release = asyncio.Event(), asyncio.Event()
+
+    class Pool:
+        async def run(self, fn: object, *args: object, timeout: float) -> bool:
+            started.set()
+            await release.wait()
+            return Path(args[0].path).exists()  # type: ignore[attr-defined]
+
+    job = asyncio.create_task(svc._pool_run(Pool(), print, scene.ref, timeout=1.0))
+    await started.wait()
+    svc._retired.append(scene)  # the scene is replaced while the job runs
+    svc._reap_scenes()
+    assert old.exists()
+    release.set()
+    assert await job is True  # the job still had its file
+    assert not old.exists()  # and it went once no job or kept preview needed it

@@ -33,6 +33,7 @@ preview says how many it used).
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import functools
 import itertools
@@ -574,6 +575,8 @@ class PlanningService(Service):
         self._scene_ids = itertools.count(1)
         self._job: _Job | None = None
         self._owned: OrderedDict[str, _Owned] = OrderedDict()
+        self._retired: list[_Scene] = []  # replaced scenes whose files may still be needed
+        self._using: collections.Counter[str] = collections.Counter()  # scene file -> jobs
         self._warm: asyncio.Task[None] | None = None
         self.counters = _Counters()
         self.last_error = ""
@@ -636,7 +639,7 @@ class PlanningService(Service):
             except ProtocolError as e:  # e.g. no registration yet: import the stack only
                 ctx.log.info("planning: no scene to warm up yet (%s)", e.message)
             await asyncio.gather(
-                *(pool.run(warm_job, ref, 0.3, timeout=120.0) for _ in range(pool.size))
+                *(self._pool_run(pool, warm_job, ref, 0.3, timeout=120.0) for _ in range(pool.size))
             )
         except Exception:
             ctx.log.exception("planning: warm-up failed; workers build the scene on first use")
@@ -765,10 +768,32 @@ class PlanningService(Service):
             old = self._scene
             self._scene = _Scene(SceneFile(key, path), proc, T, source, anatomy_id)
             self.counters.scenes += 1
-            if old is not None and not any(o.scene is old for o in self._owned.values()):
-                with contextlib.suppress(OSError):
-                    os.unlink(old.ref.path)
+            if old is not None:
+                self._retired.append(old)
+                self._reap_scenes()
             return self._scene
+
+    async def _pool_run(self, pool: Any, fn: Any, *args: Any, timeout: float) -> Any:
+        """``pool.run``, holding the scene files among ``args`` until the job is over (a worker
+        that has not cached a scene reads its file: it must not be deleted under the job)."""
+        refs = [a.path for a in args if isinstance(a, SceneFile)]
+        self._using.update(refs)
+        try:
+            return await pool.run(fn, *args, timeout=timeout)
+        finally:
+            self._using.subtract(refs)
+            self._reap_scenes()
+
+    def _reap_scenes(self) -> None:
+        """Delete the files of replaced scenes no running job and no kept preview needs."""
+        kept = []
+        for s in self._retired:
+            if self._using[s.ref.path] > 0 or any(o.scene is s for o in self._owned.values()):
+                kept.append(s)
+                continue
+            with contextlib.suppress(OSError):
+                os.unlink(s.ref.path)
+        self._retired = kept
 
     def _write_spec(
         self,
@@ -883,7 +908,9 @@ class PlanningService(Service):
         assert ctx is not None and self._flags is not None
         pool = await self._pool()
         try:
-            result: PlanResult = await pool.run(fn, *args, timeout=self.config.job_timeout_s)
+            result: PlanResult = await self._pool_run(
+                pool, fn, *args, timeout=self.config.job_timeout_s
+            )
             if self._flags is not None and self._flags.is_set(job.cancel):
                 raise PlanningCancelled("cancelled after it finished")
         except PlanningCancelled:
@@ -930,6 +957,7 @@ class PlanningService(Service):
         self._owned.move_to_end(plan.plan_id)
         while len(self._owned) > 16:
             self._owned.popitem(last=False)
+        self._reap_scenes()
         self.counters.previews += 1
         self._publish(job, "previewed", plan_id=plan.plan_id)
         self.latest_preview = result.preview.model_copy(
@@ -1060,8 +1088,8 @@ class PlanningService(Service):
             )
         operator = self._operator()
         pool = await self._pool()
-        hit = await pool.run(
-            revalidate_job, scene.ref, owned.plan, operator, timeout=self.config.job_timeout_s
+        hit = await self._pool_run(
+            pool, revalidate_job, scene.ref, owned.plan, operator, timeout=self.config.job_timeout_s
         )
         if hit is None:
             return None
