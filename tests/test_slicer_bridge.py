@@ -224,6 +224,16 @@ async def test_slicer_gets_the_anatomy_once_and_device_status(make_daemon: MakeD
     assert ndi and ndi[0].code in (1, 13) and ndi[0].error_name
 
 
+async def test_the_anatomy_follows_the_navigation_procedure(make_daemon: MakeDaemon) -> None:
+    femur = {"services.navigation.procedure": "femoroplasty", "services.slicer.port": 0}
+    d = await make_daemon(**{"services.slicer.enabled": True}, **femur)
+    got = await _read_messages(_bridge(d).port, {"POLYDATA"}, timeout=60.0)
+    (mesh_msg,) = [r for r in got if r.message_type == "POLYDATA"]
+    counts = struct.unpack_from(">10I", mesh_msg.body)
+    mesh = load_builtin("femur")  # what navigation loaded for femoroplasty, not the head
+    assert (counts[0], counts[5]) == (len(mesh.vertices), len(mesh.faces))
+
+
 async def test_a_peer_sending_garbage_is_closed_and_the_others_keep_streaming(
     make_daemon: MakeDaemon,
 ) -> None:

@@ -18,7 +18,7 @@ import contextlib
 import logging
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -103,18 +103,38 @@ class Service(abc.ABC):
 T = TypeVar("T")
 
 
+AnatomyChoice = Literal["auto", "head", "femur", "none"]
+"""The anatomy a viewer bridge sends: ``auto`` is the navigation service's (a user's mesh
+included; the head without navigation), else a built-in mesh, or none."""
+
+
+def anatomy_for(ctx: ServiceContext, choice: AnatomyChoice) -> Any:
+    """What ``choice`` means now: a built-in mesh's name, navigation's loaded ``Mesh``, or None
+    (``none``, or navigation still loading its anatomy: ask again later)."""
+    if choice != "auto":
+        return None if choice == "none" else choice
+    nav: Any = ctx.service("navigation")
+    if nav is None:
+        return "head"
+    return getattr(nav, "anatomy", None)
+
+
 class PoolOnce(Generic[T]):
-    """A value computed once in the worker pool on first demand (e.g. a mesh packed for a
-    viewer) and shared by every awaiter; ``None`` when the job failed (logged once, as
-    ``what``). ``cancel`` at the service's stop."""
+    """A value computed in the worker pool on first demand (e.g. a mesh packed for a viewer)
+    and shared by every awaiter, again only when its ``key`` changes; ``None`` when the job
+    failed (logged, as ``what``). ``cancel`` at the service's stop."""
 
     def __init__(self, what: str, timeout: float = 60.0) -> None:
         self.what = what
         self.timeout = timeout
+        self._key: object = None
         self._task: asyncio.Task[T | None] | None = None
 
-    async def get(self, ctx: ServiceContext, fn: Callable[..., T], *args: Any) -> T | None:
-        if self._task is None:
+    async def get(
+        self, ctx: ServiceContext, key: object, fn: Callable[..., T], *args: Any
+    ) -> T | None:
+        if self._task is None or key != self._key:
+            self._key = key
             self._task = asyncio.create_task(self._run(ctx, fn, args), name=self.what)
         return await asyncio.shield(self._task)
 

@@ -76,7 +76,7 @@ from foxglove.messages import (
 )
 from foxglove.websocket import ChannelView, Client, ServerListener
 from numpy.typing import ArrayLike, NDArray
-from pydantic import Field, field_validator
+from pydantic import Field
 from scipy.spatial.transform import Rotation
 
 from server import transforms as tf
@@ -91,7 +91,15 @@ from server.events import (
     MarkerLost,
 )
 from server.frames import Edge
-from server.services.base import PoolOnce, Service, ServiceConfig, ServiceContext, ServiceStatus
+from server.services.base import (
+    AnatomyChoice,
+    PoolOnce,
+    Service,
+    ServiceConfig,
+    ServiceContext,
+    ServiceStatus,
+    anatomy_for,
+)
 
 URDF_FILE = (
     Path(__file__).resolve().parents[2] / "devices" / "iiwa" / "description" / "lbr_iiwa7_r800.urdf"
@@ -122,14 +130,9 @@ class FoxgloveConfig(ServiceConfig):
     host: str = Field(default="127.0.0.1", description="interface to listen on")
     port: int = Field(default=8765, ge=0, le=65535, description="0: any free port")
     rate_hz: float = Field(default=30.0, gt=0.0, le=200.0, description="/tf and /joint_states")
-    anatomy: str = Field(default="head", description="mesh sent on /scene: head, femur, or none")
-
-    @field_validator("anatomy")
-    @classmethod
-    def _anatomy(cls, v: str) -> str:
-        if v not in ("head", "femur", "none"):
-            raise ValueError(f"anatomy must be head, femur or none, not {v!r}")
-        return v
+    anatomy: AnatomyChoice = Field(
+        default="auto", description="mesh sent (/scene): auto (navigation's), head, femur, none"
+    )
 
 
 # -- message construction (no I/O) ---------------------------------------------------------------
@@ -384,12 +387,12 @@ def target_entity(T_frame_target: ArrayLike, frame: str, unix_s: float) -> Scene
     )
 
 
-def anatomy_scene(name: str, unix_s: float) -> bytes:
-    """Worker job: a built-in anatomy mesh as one encoded ``SceneUpdate`` (entity ``anatomy``,
-    frame ``MRI``, metres, one indexed ``TriangleListPrimitive``)."""
+def anatomy_scene(anatomy: Any, unix_s: float) -> bytes:
+    """Worker job: an anatomy mesh (a built-in's name, or a loaded ``Mesh``) as one encoded
+    ``SceneUpdate`` (entity ``anatomy``, frame ``MRI``, metres, one ``TriangleListPrimitive``)."""
     from server.navigation.loaders import load_builtin
 
-    mesh = load_builtin(name)
+    mesh = load_builtin(anatomy) if isinstance(anatomy, str) else anatomy
     points = [Point3(x=x, y=y, z=z) for x, y, z in mesh.vertices.tolist()]
     prim = TriangleListPrimitive(
         pose=_pose(np.eye(4)),
@@ -665,13 +668,13 @@ class FoxgloveService(Service):
             self.counters["scene"] += 1
 
     async def _anatomy(self) -> bytes | None:
-        if self.config.anatomy == "none":
-            return None
         ctx = self._ctx
         assert ctx is not None
-        return await self._mesh.get(
-            ctx, anatomy_scene, self.config.anatomy, self._unix(ctx.clock())
-        )
+        anatomy = anatomy_for(ctx, self.config.anatomy)
+        if anatomy is None:
+            return None
+        key = anatomy if isinstance(anatomy, str) else id(anatomy)
+        return await self._mesh.get(ctx, key, anatomy_scene, anatomy, self._unix(ctx.clock()))
 
     def follow_pipelines(self) -> None:
         """Draw what the pipelines hold now, each entity only when its state changed: the

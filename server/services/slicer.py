@@ -49,7 +49,15 @@ from server.igtl import (
     status_message,
     transform_message,
 )
-from server.services.base import PoolOnce, Service, ServiceConfig, ServiceContext, ServiceStatus
+from server.services.base import (
+    AnatomyChoice,
+    PoolOnce,
+    Service,
+    ServiceConfig,
+    ServiceContext,
+    ServiceStatus,
+    anatomy_for,
+)
 
 DEFAULT_TRANSFORMS: dict[str, tuple[str, str]] = {
     # name: (target frame, source frame); the matrix maps source coordinates into target ones
@@ -77,7 +85,9 @@ class SlicerConfig(ServiceConfig):
         default_factory=lambda: {k: list(v) for k, v in DEFAULT_TRANSFORMS.items()},
         description="device name -> [target frame, source frame]",
     )
-    anatomy: str = Field(default="head", description="mesh sent as POLYDATA: head, femur, or none")
+    anatomy: AnatomyChoice = Field(
+        default="auto", description="mesh sent (POLYDATA): auto (navigation's), head, femur, none"
+    )
     max_clients: int = Field(default=4, ge=1, le=64)
     write_buffer_bytes: int = Field(default=1 << 20, ge=1 << 14, le=1 << 28)
 
@@ -88,13 +98,6 @@ class SlicerConfig(ServiceConfig):
             device_name(name)
             if len(pair) != 2 or not all(isinstance(p, str) and p for p in pair):
                 raise ValueError(f"transform {name!r}: give [target frame, source frame]")
-        return v
-
-    @field_validator("anatomy")
-    @classmethod
-    def _anatomy(cls, v: str) -> str:
-        if v not in ("head", "femur", "none"):
-            raise ValueError(f"anatomy must be head, femur or none, not {v!r}")
         return v
 
 
@@ -324,18 +327,21 @@ class SlicerService(Service):
             self.counters["sent"] += 1
 
     async def _anatomy_mesh(self) -> bytes | None:
-        """The anatomy as POLYDATA, packed once in the worker pool (None: not configured)."""
-        if self.config.anatomy == "none":
-            return None
+        """The anatomy as POLYDATA, packed once in the worker pool (None: none to send)."""
         ctx = self._ctx
         assert ctx is not None
+        anatomy = anatomy_for(ctx, self.config.anatomy)
+        if anatomy is None:
+            return None
         stamp = self._unix(ctx.clock())
-        return await self._mesh.get(ctx, anatomy_polydata, self.config.anatomy, stamp)
+        key = anatomy if isinstance(anatomy, str) else id(anatomy)
+        return await self._mesh.get(ctx, key, anatomy_polydata, anatomy, stamp)
 
 
-def anatomy_polydata(name: str, unix_time: float) -> bytes:
-    """Worker job: a built-in anatomy mesh as one OpenIGTLink POLYDATA message (mm, MRI)."""
+def anatomy_polydata(anatomy: Any, unix_time: float) -> bytes:
+    """Worker job: an anatomy mesh (a built-in's name, or a loaded ``Mesh``) as one OpenIGTLink
+    POLYDATA message (mm, MRI)."""
     from server.navigation.loaders import load_builtin
 
-    mesh = load_builtin(name)
+    mesh = load_builtin(anatomy) if isinstance(anatomy, str) else anatomy
     return polydata_message("Anatomy", mesh.vertices, mesh.faces, unix_time)
