@@ -12,7 +12,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-SIMULATORS: tuple[str, ...] = ("ndi", "iiwa", "clicker")
+SIMULATORS: tuple[str, ...] = ("ndi", "iiwa", "clicker", "replay")
 
 
 def build_parser() -> argparse.ArgumentParser:

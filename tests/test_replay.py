@@ -1,0 +1,217 @@
+"""``rams-sim replay``: a recorded simulated session played into a fresh daemon whose devices are
+all real (pointed at the replay's endpoints) reproduces what was seen: the same tracker frames,
+robot states, clicker events and navigation target. Plus the errors of files that are not
+recordings and of recordings cut short."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from clients.unity_stub.scenarios import scenario
+from devices.iiwa.messages import decode_monitoring
+from devices.replay.recording import NotARecording, ReplayError, load_recording
+from server.app import Daemon
+from server.config import load_config
+from tests.robot_rig import SIMULATED, operator, robot_ready
+from tests.waiting import until
+
+ROOT = Path(__file__).resolve().parent.parent
+TOKEN = "replay-test-token-0123456789"
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def samples(path: Path, topic: str) -> list[dict[str, Any]]:
+    rec = load_recording(path)
+    return [json.loads(m.data) for m in rec.topic(f"/topic/{topic}")]
+
+
+def select_events(clicker: list[dict[str, Any]]) -> list[tuple[str, int]]:
+    return [
+        (c["event"], c["device_seq"])
+        for c in clicker
+        if c["event"] in ("select_target", "confirm", "cancel", "long_press")
+    ]
+
+
+async def record_session(tmp_path: Path) -> Path:
+    """A simulated TMS session: the operator takes the lease, streams its head and hands, the
+    clicker is pressed, a named target is set."""
+    cfg = {
+        **SIMULATED,
+        "server.port": 0,
+        "server.token": TOKEN,
+        "data_dir": str(tmp_path / "a"),
+        "devices.clicker.mode": "simulated",
+        "recording.flush_s": 0.1,
+    }
+    d = Daemon(load_config(None, cfg))
+    await d.start()
+    try:
+        await until(lambda: robot_ready(d), 30.0, "the simulated robot and tracker")
+        async with operator(d.port, name="replayed-op", token=TOKEN, encoding="msgpack") as op:
+            await op.request({"type": "take_lease"})
+            await op.subscribe("target")
+            poses = scenario("standing", rate_hz=30.0, duration_s=3.0)
+            t_start = time.time()
+            for i, msg in enumerate(poses):
+                msg = {**msg, "stamp": time.time()}
+                msg["head"] = {**msg["head"], "stamp": msg["stamp"]}
+                await op.send(msg)
+                if i == 15:
+                    await op.request({"type": "sim_clicker", "script": "press:0.2,idle:0.3"})
+                if i == 50:
+                    await op.request({"type": "set_target", "name": "M1_hand_left"})
+                await asyncio.sleep(max(0.0, t_start + (i + 1) / 30.0 - time.time()))
+    finally:
+        await d.stop()
+    assert d.recorder is not None
+    (path,) = d.recorder.files()
+    return path
+
+
+async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
+    tmp_path: Path,
+) -> None:
+    path = await record_session(tmp_path)
+    fri_port, clicker_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
+    daemon_port = free_port(socket.SOCK_STREAM)
+    cfg_path = tmp_path / "replay.toml"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "devices.sim_cli",
+            "replay",
+            str(path),
+            "--fri",
+            f"127.0.0.1:{fri_port}",
+            "--clicker",
+            f"127.0.0.1:{clicker_port}",
+            "--daemon",
+            f"127.0.0.1:{daemon_port}",
+            "--token",
+            TOKEN,
+            "--write-config",
+            str(cfg_path),
+            "--start-timeout",
+            "60",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        await until(lambda: cfg_path.exists() or proc.poll() is not None, 20.0, "the config")
+        assert proc.poll() is None, proc.communicate()
+        overrides = {
+            "data_dir": str(tmp_path / "b"),
+            "server.token": TOKEN,
+            "recording.flush_s": 0.1,
+            "devices.iiwa.realtime_priority": 0,
+            "services.planning.warm_up": False,
+        }
+        cfg = load_config(cfg_path, overrides)
+        assert cfg.devices.ndi.mode == "serial" and cfg.devices.iiwa.mode == "real"
+        assert cfg.devices.clicker.mode == "real" and not cfg.simulated
+        b = Daemon(cfg)
+        await b.start()
+        try:
+            loop = asyncio.get_running_loop()
+            rc = await loop.run_in_executor(None, lambda: proc.wait(60.0))
+        finally:
+            await b.stop()
+        out, err = proc.communicate()
+        assert rc == 0, (out, err)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert b.recorder is not None
+    (replayed,) = b.recorder.files()
+
+    # the tracker: every frame the new daemon saw is the recorded frame of that number
+    def frames(p: Path) -> list[dict[str, Any]]:  # not the notice of leaving tracking at stop
+        return [s for s in samples(p, "tracking") if "tracker_stopped" not in s["system_status"]]
+
+    was = {s["frame_number"]: s for s in frames(path)}
+    matched = [s for s in frames(replayed) if s["frame_number"] in was and s["tools"]]
+    assert len(matched) > 100, (len(matched), err)  # 60 Hz for about 3 s
+    stale = 0
+    for s in matched:
+        old = was[s["frame_number"]]
+        for t_new, t_old in zip(s["tools"], old["tools"], strict=True):
+            assert t_new["name"] == t_old["name"]
+            if t_new["status"] != t_old["status"]:
+                # staleness is each daemon's own judgement of when frames came (where the
+                # recorded daemon did not ask, its loop busy at start-up, the replay repeats
+                # the last frame and the new daemon rightly calls it stale)
+                assert "stale" in t_new["reason"] + t_old["reason"], (t_new, t_old)
+                stale += 1
+                continue
+            if t_new.get("pose") is not None:
+                np.testing.assert_allclose(
+                    t_new["pose"]["position"], t_old["pose"]["position"], rtol=0, atol=1e-12
+                )
+                np.testing.assert_allclose(
+                    t_new["pose"]["orientation"], t_old["pose"]["orientation"], rtol=0, atol=1e-12
+                )
+
+    assert stale < len(matched) // 4, (stale, len(matched))
+
+    # the robot: the states the new daemon published are recorded controller states
+    rec = load_recording(path)
+    monitored = [decode_monitoring(m.data).measured_q for m in rec.topic("/device/iiwa/rx")]
+    recorded_q = {tuple(float(v) for v in q) for q in monitored if q is not None}
+    states = samples(replayed, "robot_state")
+    assert len(states) > 50
+    assert all(tuple(s["q"]) in recorded_q for s in states)
+
+    # the clicker: the same presses, from the same datagrams
+    presses = select_events(samples(path, "clicker"))
+    assert presses, "the recording has no clicker press"
+    assert select_events(samples(replayed, "clicker")) == presses
+
+    # navigation: the same target, in MRI (its W fields need the HMD calibration and the
+    # patient registration, which the simulated recording had seeded and the new daemon lacks)
+    def last_target(p: Path) -> dict[str, Any]:
+        t = [s for s in samples(p, "target") if s.get("target")][-1]["target"]
+        t["spot"] = {k: v for k, v in t["spot"].items() if not k.endswith("_w")}
+        return t
+
+    assert last_target(replayed) == last_target(path)
+    assert "the recording has no reply" not in err  # every command the daemon sent was recorded
+
+
+# -- files that are not (whole) recordings -------------------------------------------------------
+def test_a_file_that_is_not_mcap_is_a_typed_readable_error(tmp_path: Path) -> None:
+    p = tmp_path / "notes.mcap"
+    p.write_text("not a recording at all\n")
+    with pytest.raises(NotARecording, match="not an MCAP recording"):
+        load_recording(p)
+    with pytest.raises(ReplayError, match="no such file"):
+        load_recording(tmp_path / "missing.mcap")
+    r = subprocess.run(
+        [sys.executable, "-m", "devices.sim_cli", "replay", str(p), "--clicker", "7399"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 1 and "not an MCAP recording" in r.stderr
+    assert "Traceback" not in r.stderr
