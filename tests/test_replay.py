@@ -215,3 +215,77 @@ def test_a_file_that_is_not_mcap_is_a_typed_readable_error(tmp_path: Path) -> No
     )
     assert r.returncode == 1 and "not an MCAP recording" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_a_recording_cut_short_replays_what_it_has_and_says_what_is_missing(
+    tmp_path: Path,
+) -> None:
+    from devices.clicker.codec import ClickerSample, encode
+    from server.recording import Recorder, bytes_spec
+
+    key = bytes(range(32))
+    rec = Recorder(tmp_path / "rec", flush_s=0.05)
+    rec.start()
+    ch = rec.channel(bytes_spec("/device/clicker/rx", sim_key_hex=key.hex()))
+    t0 = time.time_ns()
+    sent = [encode(ClickerSample(7, 100 + i, 20 * i, 0, 0, 0, 90), key) for i in range(40)]
+    for i, data in enumerate(sent):
+        rec.record(ch, data, unix_ns=t0 + i * 20_000_000)  # 50 Hz over 0.8 s
+    deadline = time.monotonic() + 10.0
+    while rec.stats.recorded < len(sent):
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    time.sleep(0.3)  # flushed: the file holds every datagram, but no summary yet
+    (path,) = rec.files()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes())  # the file as a kill leaves it
+    rec.close()
+
+    loaded = load_recording(cut)
+    assert "cut short" in loaded.truncated and len(loaded.messages) == len(sent)
+    assert [m.data for m in loaded.messages] == sent
+    assert load_recording(path).truncated == ""  # the closed file is whole
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx:
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(10.0)
+        port = rx.getsockname()[1]
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "devices.sim_cli",
+                "replay",
+                str(cut),
+                "--clicker",
+                f"127.0.0.1:{port}",
+                "--speed",
+                "4",
+            ],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        got = [rx.recv(100) for _ in sent]
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert got == sent  # every datagram, in order, as recorded
+    assert "cut short" in err
+    assert "no NDI tracker bytes" in err and "no FRI monitoring datagrams" in err
+    assert 'key_hex = "' + key.hex() in out and "id = 7" in out  # the config to use
+
+
+def test_a_non_recording_and_a_bad_speed_exit_with_one_line(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    r = subprocess.run(
+        [sys.executable, "-m", "devices.sim_cli", "replay", str(empty), "--speed", "0"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 1 and "--speed must be between" in r.stderr
+    with pytest.raises(NotARecording, match="0 bytes"):
+        load_recording(empty)

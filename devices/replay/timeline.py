@@ -15,13 +15,20 @@ from collections.abc import Callable
 
 class Timeline:
     def __init__(
-        self, origin_ns: int, speed: float = 1.0, clock: Callable[[], float] = time.monotonic
+        self,
+        origin_ns: int,
+        speed: float = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] | None = None,
     ) -> None:
+        """``clock`` and ``sleep`` go together: a test's fake clock comes with a ``sleep`` that
+        advances it (the default sleep waits on ``stopped``, so a stop wakes it)."""
         if not speed > 0.0:
             raise ValueError(f"speed must be positive, not {speed}")
         self.origin_ns = origin_ns
         self.speed = speed
         self.clock = clock
+        self._sleep = sleep
         self.t0: float | None = None
         self.started = threading.Event()
         self.stopped = threading.Event()
@@ -58,7 +65,10 @@ class Timeline:
             left = self.due(unix_ns) - self.clock()
             if left <= 0:
                 return True
-            self.stopped.wait(min(left, 0.05))
+            if self._sleep is not None:
+                self._sleep(min(left, 0.05))
+            else:
+                self.stopped.wait(min(left, 0.05))
         return False
 
     def wait_started(self, timeout: float | None = None) -> bool:
