@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import msgpack
 import numpy as np
 import pytest
 
@@ -76,6 +77,9 @@ async def record_session(tmp_path: Path) -> Path:
                     await op.request({"type": "sim_clicker", "script": "press:0.2,idle:0.3"})
                 if i == 50:
                     await op.request({"type": "set_target", "name": "M1_hand_left"})
+                if i == 65:
+                    preview = await op.request({"type": "move_to_joints", "named": "park"})
+                    assert preview["type"] == "plan_preview"
                 await asyncio.sleep(max(0.0, t_start + (i + 1) / 30.0 - time.time()))
     finally:
         await d.stop()
@@ -145,16 +149,30 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
     assert b.recorder is not None
     (replayed,) = b.recorder.files()
 
-    # the tracker: every frame the new daemon saw is the recorded frame of that number
-    def frames(p: Path) -> list[dict[str, Any]]:  # not the notice of leaving tracking at stop
-        return [s for s in samples(p, "tracking") if "tracker_stopped" not in s["system_status"]]
+    # the tracker: every frame the new daemon saw is a recorded frame, tool by tool
+    def frames(p: Path) -> list[dict[str, Any]]:  # not the notices of leaving tracking
+        return [
+            s
+            for s in samples(p, "tracking")
+            if not any(x.startswith("tracker_") for x in s["system_status"])
+        ]
 
-    was = {s["frame_number"]: s for s in frames(path)}
-    matched = [s for s in frames(replayed) if s["frame_number"] in was and s["tools"]]
+    # the new daemon's frames are a subsequence of the recorded ones (frames it polled past are
+    # skipped, a frame repeated in a gap of the recording is seen twice); frame numbers restart
+    # when a tracker re-synchronises, so frames are matched in order, not by number alone
+    was = frames(path)
+    matched: list[tuple[dict[str, Any], dict[str, Any]]] = []
+    i = 0
+    for s in frames(replayed):
+        j = next(
+            (k for k in range(i, len(was)) if was[k]["frame_number"] == s["frame_number"]), None
+        )
+        if j is not None and s["tools"]:
+            matched.append((s, was[j]))
+            i = j
     assert len(matched) > 100, (len(matched), err)  # 60 Hz for about 3 s
     stale = 0
-    for s in matched:
-        old = was[s["frame_number"]]
+    for s, old in matched:
         for t_new, t_old in zip(s["tools"], old["tools"], strict=True):
             assert t_new["name"] == t_old["name"]
             if t_new["status"] != t_old["status"]:
@@ -195,6 +213,22 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
         return t
 
     assert last_target(replayed) == last_target(path)
+
+    # the plan preview for the same request, from the same robot state: the same plan
+    def previews(p: Path) -> list[dict[str, Any]]:
+        r = load_recording(p)
+        (sid,) = [
+            s for s in r.sessions() if r.metadata[f"/session/{s}/in"]["client"] == "replayed-op"
+        ]
+        return [
+            m
+            for m in (msgpack.unpackb(x.data) for x in r.topic(f"/session/{sid}/out"))
+            if m["type"] == "plan_preview"
+        ]
+
+    (was_plan,) = previews(path)
+    (new_plan,) = previews(replayed)
+    assert new_plan == was_plan  # the plan id is a hash of the content: equal plans, equal ids
     assert "the recording has no reply" not in err  # every command the daemon sent was recorded
 
 
