@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 from collections.abc import Awaitable, Callable, Sequence
 from importlib.metadata import PackageNotFoundError
@@ -51,7 +52,7 @@ from server.frames import FrameError, FrameGraph
 from server.hub import Hub
 from server.lease import LeaseManager
 from server.log import RateLimitedLog, kv
-from server.recording import Recorder, json_schema_spec
+from server.recording import ChannelSpec, Recorder, json_schema_spec
 from server.routing import Request, Router, Rule
 from server.services import service_classes
 from server.services.base import Service, ServiceContext
@@ -64,6 +65,8 @@ from server.workers import WorkerPool
 log = logging.getLogger("ramsd")
 
 SIM_RATE_HZ = 30.0
+STATIC_EDGES_CHECK_S = 0.5
+STATIC_EDGES_EVERY_S = 10.0
 
 
 def _server_version() -> str:
@@ -166,6 +169,8 @@ class Daemon:
         self._tasks.append(asyncio.create_task(self._status_loop(), name="status"))
         if self.world is not None:
             self._tasks.append(asyncio.create_task(self._sim_loop(), name="sim"))
+        if self.recorder is not None:
+            self._tasks.append(asyncio.create_task(self._static_edges_loop(), name="rec-static"))
         log.info(
             "ramsd listening",
             **kv(
@@ -449,6 +454,33 @@ class Daemon:
             log.error("recording off", **kv(reason=self.recording_fault))
             return
         self.recorder = rec
+
+    async def _static_edges_loop(self) -> None:
+        """Record the frame graph's static edges (calibrations, registrations: what a replay
+        needs to configure and the store does not travel with a recording) on
+        ``/frames/static``: when they change, and every ``STATIC_EDGES_EVERY_S`` so that every
+        file of a rotation has them."""
+        rec = self.recorder
+        assert rec is not None
+        key = rec.channel(ChannelSpec("/frames/static", "json"))
+        last: list[dict[str, Any]] | None = None
+        since = 0.0
+        while True:
+            edges = [
+                {
+                    "parent": e.parent,
+                    "child": e.child,
+                    "T": [float(v) for v in e.T.reshape(-1)],
+                    "source": e.source,
+                }
+                for e in self.frames.edges()
+                if e.static
+            ]
+            since += STATIC_EDGES_CHECK_S
+            if edges != last or since >= STATIC_EDGES_EVERY_S:
+                rec.record(key, json.dumps({"edges": edges}).encode())
+                last, since = edges, 0.0
+            await asyncio.sleep(STATIC_EDGES_CHECK_S)
 
     def topic_available(self, name: str) -> bool:
         return not TOPICS[name].simulated_only or self.simulated

@@ -23,6 +23,7 @@ from devices.iiwa.messages import decode_monitoring
 from devices.replay.recording import NotARecording, ReplayError, load_recording
 from server.app import Daemon
 from server.config import load_config
+from tests.conftest import MakeDaemon
 from tests.robot_rig import SIMULATED, operator, robot_ready
 from tests.waiting import until
 
@@ -133,6 +134,8 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
         cfg = load_config(cfg_path, overrides)
         assert cfg.devices.ndi.mode == "serial" and cfg.devices.iiwa.mode == "real"
         assert cfg.devices.clicker.mode == "real" and not cfg.simulated
+        cal = cfg.services.calibration  # type: ignore[attr-defined]
+        assert cal.patient_registration is not None and cal.hmd_calibration is not None
         b = Daemon(cfg)
         await b.start()
         try:
@@ -142,6 +145,9 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
             await b.stop()
         out, err = proc.communicate()
         assert rc == 0, (out, err)
+        assert "replay: started (x1" in out
+        last = [line for line in out.splitlines() if line.startswith("replay: ")][-1]
+        assert all(part in last for part in ("ndi", "fri", "clicker", "session")), last
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -205,14 +211,47 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
     assert presses, "the recording has no clicker press"
     assert select_events(samples(replayed, "clicker")) == presses
 
-    # navigation: the same target, in MRI (its W fields need the HMD calibration and the
-    # patient registration, which the simulated recording had seeded and the new daemon lacks)
-    def last_target(p: Path) -> dict[str, Any]:
-        t = [s for s in samples(p, "target") if s.get("target")][-1]["target"]
-        t["spot"] = {k: v for k, v in t["spot"].items() if not k.endswith("_w")}
-        return t
+    # navigation: the same targets, one after the other: the press selects where the probe's
+    # ray meets the anatomy (the new daemon has the recorded registrations from the printed
+    # configuration), then the named target
+    def targets(p: Path) -> list[list[dict[str, Any]]]:
+        """The target samples, grouped by target (source and name)."""
+        groups: list[list[dict[str, Any]]] = []
+        for sample in samples(p, "target"):
+            t = sample.get("target")
+            if t is None:
+                continue
+            if not groups or (t["source"], t.get("name")) != (
+                groups[-1][-1]["source"],
+                groups[-1][-1].get("name"),
+            ):
+                groups.append([])
+            groups[-1].append(t)
+        return groups
 
-    assert last_target(replayed) == last_target(path)
+    was_t, new_t = targets(path), targets(replayed)
+    assert (
+        [(g[0]["source"], g[0].get("name")) for g in new_t]
+        == [(g[0]["source"], g[0].get("name")) for g in was_t]
+        == [("ray", None), ("named", "M1_hand_left")]
+    )
+    # the press lands on a frame or two from where it did: each frame's tracker noise (0.25 mm
+    # RMS per marker, moved along the probe's lever to the scalp) moves the hit by a few mm
+    ray_was, ray_new = (np.array(g[0][0]["spot"]["point"]) for g in (was_t, new_t))
+    assert np.linalg.norm(ray_new - ray_was) < 0.005
+    named_was, named_new = was_t[1][-1], new_t[1][-1]
+    for k in ("point", "normal", "triangle"):  # the named target: exactly where it was
+        assert named_new["spot"][k] == named_was["spot"][k]
+
+    # ... and in W (through the replayed HMD stream and the tracker's headset marker: W is gone
+    # once the stream ends), within the spread the recorded W point shows from frame to frame
+    def in_w(group: list[dict[str, Any]]) -> np.ndarray:
+        return np.array([t["spot"]["point_w"] for t in group if "point_w" in t["spot"]])
+
+    w_was, w_new = in_w(was_t[1]), in_w(new_t[1])
+    assert len(w_was) > 5 and len(w_new) > 5
+    spread = float(np.max(np.linalg.norm(w_was - w_was.mean(axis=0), axis=1)))
+    assert np.linalg.norm(w_new.mean(axis=0) - w_was.mean(axis=0)) < spread
 
     # the plan preview for the same request, from the same robot state: the same plan
     def previews(p: Path) -> list[dict[str, Any]]:
@@ -323,3 +362,55 @@ def test_a_non_recording_and_a_bad_speed_exit_with_one_line(tmp_path: Path) -> N
     assert r.returncode == 1 and "--speed must be between" in r.stderr
     with pytest.raises(NotARecording, match="0 bytes"):
         load_recording(empty)
+
+
+# -- the calibration keys a replay configures, and the static edges it reads them from ----------
+async def test_configured_registrations_apply_without_a_world_and_are_recorded(
+    make_daemon: MakeDaemon,
+) -> None:
+    from devices.replay.player import recorded_calibrations
+
+    T = np.eye(4)
+    T[:3, 3] = [0.01, -0.02, 0.3]
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    T[:2, :2] = [[c, -s_], [s_, c]]
+    H = np.eye(4)
+    H[:3, 3] = [0.0, 0.05, -0.02]
+    d = await make_daemon(
+        **{
+            "services.calibration.patient_registration": [float(v) for v in T.reshape(-1)],
+            "services.calibration.hmd_calibration": [float(v) for v in H.reshape(-1)],
+            "recording.flush_s": 0.1,
+        }
+    )
+    assert d.world is None
+    edge = d.frames.edge("O_head", "MRI")
+    assert edge is not None and edge.source == "registration" and edge.static
+    np.testing.assert_allclose(edge.T, T, rtol=0, atol=1e-15)
+    hmd = d.frames.edge("H", "O_holo")
+    assert hmd is not None and hmd.source == "calibration:config"
+    np.testing.assert_allclose(hmd.T, H, rtol=0, atol=1e-15)
+    assert d.recorder is not None
+    rec = d.recorder
+
+    def static_recorded() -> bool:  # the file being written is read up to its last flush
+        files = rec.files()
+        return bool(files) and bool(load_recording(files[-1]).topic("/frames/static"))
+
+    await until(static_recorded, 10.0, "the static edges recorded")
+    await d.stop()
+    (path,) = d.recorder.files()
+    loaded = load_recording(path)
+    got = recorded_calibrations(loaded, time.time_ns())
+    np.testing.assert_allclose(got["patient_registration"][0], T.reshape(-1), rtol=0, atol=0)
+    np.testing.assert_allclose(got["hmd_calibration"][0], H.reshape(-1), rtol=0, atol=0)
+    assert "robot_base_in_tracker" not in got  # none configured, none recorded
+
+
+async def test_a_configured_registration_that_is_not_rigid_is_refused(
+    make_daemon: MakeDaemon,
+) -> None:
+    bad = [float(v) for v in (2.0 * np.eye(4)).reshape(-1)]  # a scaling, not a rigid transform
+    d = await make_daemon(**{"services.calibration.patient_registration": bad})
+    assert "patient_registration" in d.service_faults["calibration"]
+    assert d.frames.edge("O_head", "MRI") is None

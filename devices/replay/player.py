@@ -11,11 +11,14 @@ ends when the clock passes the recording's last message.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from devices.ndi.sim_server import SimServer
 from devices.replay import ndi
@@ -38,6 +41,47 @@ class Endpoints:
     daemon: tuple[str, int] | None = None  # the daemon's protocol address
     token: str | None = None
     session: str | None = None
+
+
+STATIC_EDGES = "/frames/static"
+#: recorded static edges -> the calibration keys that configure them in a daemon without a store
+CALIBRATION_KEYS: tuple[tuple[str, str, str], ...] = (
+    ("O_head", "MRI", "patient_registration"),
+    ("N", "robot_base", "robot_base_in_tracker"),
+    ("H", "O_holo", "hmd_calibration"),
+)
+
+
+def recorded_calibrations(rec: Recording, at_ns: int) -> dict[str, tuple[list[float], str]]:
+    """The calibration keys for the static edges the recorded daemon had at ``at_ns`` (its
+    last ``/frames/static`` record by then, else its first): key -> (16 floats, source)."""
+    msgs = rec.topic(STATIC_EDGES)
+    if not msgs:
+        return {}
+    before = [m for m in msgs if m.unix_ns <= at_ns]
+    try:
+        edges = json.loads((before[-1] if before else msgs[0]).data)["edges"]
+    except (ValueError, KeyError, TypeError):
+        return {}
+    found: dict[tuple[str, str], tuple[np.ndarray, str]] = {}
+    for e in edges:
+        try:
+            T = np.asarray(e["T"], dtype=np.float64).reshape(4, 4)
+            found[(str(e["parent"]), str(e["child"]))] = (T, str(e.get("source", "")))
+        except (ValueError, KeyError, TypeError):
+            continue
+    out: dict[str, tuple[list[float], str]] = {}
+    for parent, child, key in CALIBRATION_KEYS:
+        if (parent, child) in found:
+            T, source = found[(parent, child)]
+        elif (child, parent) in found:
+            T, source = found[(child, parent)]
+            T = np.asarray(np.linalg.inv(T), dtype=np.float64)
+        else:
+            continue
+        if np.all(np.isfinite(T)):
+            out[key] = ([float(v) for v in T.reshape(-1)], source)
+    return out
 
 
 def guess_fri_version(data: bytes) -> str | None:
@@ -245,6 +289,11 @@ class Replay:
                     )
                 else:
                     lines.append('key_hex = ""  # a real clicker: its key from your config')
+        cal = recorded_calibrations(self.rec, self.timeline.origin_ns)
+        if cal:
+            lines.append("[services.calibration]  # as the recorded daemon had them")
+            for key, (values, source) in cal.items():
+                lines.append(f"{key} = [{', '.join(repr(v) for v in values)}]  # {source}")
         if ep.daemon is not None:
             lines += ["[server]", f'host = "{ep.daemon[0]}"', f"port = {ep.daemon[1]}"]
         return "\n".join(lines) + "\n"

@@ -178,6 +178,18 @@ class CalibrationConfig(ServiceConfig):
         max_length=16,
         description="configured N <- robot_base (4x4 row-major, metres) until registered",
     )
+    patient_registration: list[float] | None = Field(
+        default=None,
+        min_length=16,
+        max_length=16,
+        description="configured O_head <- MRI (4x4 row-major, metres) until registered",
+    )
+    hmd_calibration: list[float] | None = Field(
+        default=None,
+        min_length=16,
+        max_length=16,
+        description="configured H <- O_holo (4x4 row-major, metres) until an HMD calibration",
+    )
 
 
 # -- the pool's jobs (module-level: pickled by name) -----------------------------------------------
@@ -363,6 +375,12 @@ class CalibrationService(Service):
             T = np.asarray(self.config.robot_base_in_tracker, dtype=np.float64).reshape(4, 4)
             ctx.frames.set("N", "robot_base", T, source="config", static=True)
             self.applied["N <- robot_base"] = "config"
+        if "O_head <- MRI" not in self.applied and self.config.patient_registration:
+            T = np.asarray(self.config.patient_registration, dtype=np.float64).reshape(4, 4)
+            self._apply_patient(T, "config")
+        if self.T_Oholo_H is None and self.config.hmd_calibration:
+            T = np.asarray(self.config.hmd_calibration, dtype=np.float64).reshape(4, 4)
+            self._apply_hmd(tf.invert(T), "config")
         ctx.register(
             CalibrationStart, self._on_start, Rule.lease_holder, since_minor=CALIBRATION_MINOR
         )
@@ -407,8 +425,10 @@ class CalibrationService(Service):
                 raise ValueError(f"services.calibration.fiducials.{name}: 3 finite metres needed")
         if len(c.fiducials) < 3:
             raise ValueError("services.calibration.fiducials: at least 3 are needed")
-        if c.robot_base_in_tracker is not None:
-            tf.validate(np.asarray(c.robot_base_in_tracker).reshape(4, 4), "robot_base_in_tracker")
+        for key in ("robot_base_in_tracker", "patient_registration", "hmd_calibration"):
+            value = getattr(c, key)
+            if value is not None:
+                tf.validate(np.asarray(value, dtype=np.float64).reshape(4, 4), key)
 
     # -- stored results ------------------------------------------------------------------------
     async def _reload(self) -> None:
