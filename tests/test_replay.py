@@ -57,7 +57,7 @@ async def record_session(tmp_path: Path) -> Path:
         **SIMULATED,
         "server.port": 0,
         "server.token": TOKEN,
-        "data_dir": str(tmp_path / "a"),
+        "data_dir": str(tmp_path / "data"),
         "devices.clicker.mode": "simulated",
         "recording.flush_s": 0.1,
     }
@@ -89,10 +89,21 @@ async def record_session(tmp_path: Path) -> Path:
     return path
 
 
+_RECORDED: dict[str, Path] = {}
+
+
+async def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One recorded session for the replays at each speed (recording it takes a while)."""
+    if "path" not in _RECORDED:
+        _RECORDED["path"] = await record_session(tmp_path_factory.mktemp("recorded"))
+    return _RECORDED["path"]
+
+
+@pytest.mark.parametrize("speed", [1.0, 2.0])
 async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
-    tmp_path: Path,
+    tmp_path: Path, tmp_path_factory: pytest.TempPathFactory, speed: float
 ) -> None:
-    path = await record_session(tmp_path)
+    path = await recorded(tmp_path_factory)
     fri_port, clicker_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     daemon_port = free_port(socket.SOCK_STREAM)
     cfg_path = tmp_path / "replay.toml"
@@ -113,6 +124,8 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
             TOKEN,
             "--write-config",
             str(cfg_path),
+            "--speed",
+            str(speed),
             "--start-timeout",
             "60",
         ],
@@ -145,7 +158,7 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
             await b.stop()
         out, err = proc.communicate()
         assert rc == 0, (out, err)
-        assert "replay: started (x1" in out
+        assert f"replay: started (x{speed:g}" in out
         last = [line for line in out.splitlines() if line.startswith("replay: ")][-1]
         assert all(part in last for part in ("ndi", "fri", "clicker", "session")), last
     finally:
@@ -167,18 +180,24 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
     # skipped, a frame repeated in a gap of the recording is seen twice); frame numbers restart
     # when a tracker re-synchronises, so frames are matched in order, not by number alone
     was = frames(path)
+    seen = [s for s in frames(replayed) if s["tools"]]
     matched: list[tuple[dict[str, Any], dict[str, Any]]] = []
     i = 0
-    for s in frames(replayed):
+    for s in seen:
         j = next(
             (k for k in range(i, len(was)) if was[k]["frame_number"] == s["frame_number"]), None
         )
-        if j is not None and s["tools"]:
-            matched.append((s, was[j]))
-            i = j
-    assert len(matched) > 100, (len(matched), err)  # 60 Hz for about 3 s
-    stale = 0
+        assert j is not None, f"frame {s['frame_number']} was not recorded after {i}"
+        matched.append((s, was[j]))
+        i = j
+    # how many it saw depends on how fast each daemon polled (a loaded machine polls slower than
+    # 60 Hz); it must see a good part of them, not only the first and the last
+    assert len({old["frame_number"] for _, old in matched}) > len(was) // 4, (len(matched), err)
+    stale = 0  # frames one of the daemons judged stale
     for s, old in matched:
+        stale += any(
+            t["status"] != u["status"] for t, u in zip(s["tools"], old["tools"], strict=True)
+        )
         for t_new, t_old in zip(s["tools"], old["tools"], strict=True):
             assert t_new["name"] == t_old["name"]
             if t_new["status"] != t_old["status"]:
@@ -186,7 +205,6 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
                 # recorded daemon did not ask, its loop busy at start-up, the replay repeats
                 # the last frame and the new daemon rightly calls it stale)
                 assert "stale" in t_new["reason"] + t_old["reason"], (t_new, t_old)
-                stale += 1
                 continue
             if t_new.get("pose") is not None:
                 np.testing.assert_allclose(
@@ -196,14 +214,14 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
                     t_new["pose"]["orientation"], t_old["pose"]["orientation"], rtol=0, atol=1e-12
                 )
 
-    assert stale < len(matched) // 4, (stale, len(matched))
+    assert stale < len(matched) // 4, (stale, len(matched))  # most frames: the same verdict
 
     # the robot: the states the new daemon published are recorded controller states
     rec = load_recording(path)
     monitored = [decode_monitoring(m.data).measured_q for m in rec.topic("/device/iiwa/rx")]
     recorded_q = {tuple(float(v) for v in q) for q in monitored if q is not None}
     states = samples(replayed, "robot_state")
-    assert len(states) > 50
+    assert len(states) > 10  # published at 50 Hz while the states came (the FRI replay: seconds)
     assert all(tuple(s["q"]) in recorded_q for s in states)
 
     # the clicker: the same presses, from the same datagrams
@@ -267,7 +285,15 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
 
     (was_plan,) = previews(path)
     (new_plan,) = previews(replayed)
-    assert new_plan == was_plan  # the plan id is a hash of the content: equal plans, equal ids
+    # it starts from the measured joints the daemon had when the request came: a recorded state,
+    # the one the recorded daemon used or one a few FRI cycles from it (the simulated joints
+    # carry 1e-6 rad of noise per sample)
+    assert tuple(new_plan["start"]) in recorded_q
+    np.testing.assert_allclose(new_plan["start"], was_plan["start"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(new_plan["goal"], was_plan["goal"], rtol=0, atol=1e-12)
+    assert new_plan["duration_s"] == pytest.approx(was_plan["duration_s"], abs=1e-3)
+    if new_plan["start"] == was_plan["start"]:  # the same state: the same plan, the same id
+        assert new_plan == was_plan
     assert "the recording has no reply" not in err  # every command the daemon sent was recorded
 
 
@@ -395,7 +421,10 @@ async def test_configured_registrations_apply_without_a_world_and_are_recorded(
 
     def static_recorded() -> bool:  # the file being written is read up to its last flush
         files = rec.files()
-        return bool(files) and bool(load_recording(files[-1]).topic("/frames/static"))
+        try:
+            return bool(files) and bool(load_recording(files[-1]).topic("/frames/static"))
+        except ReplayError:  # opened, its magic not written yet
+            return False
 
     await until(static_recorded, 10.0, "the static edges recorded")
     await d.stop()
