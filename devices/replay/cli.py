@@ -38,9 +38,15 @@ def register(subparsers: Any) -> None:
         "--ndi-tcp", type=int, metavar="PORT", help="also serve the tracker on TCP (0: any port)"
     )
     p.add_argument("--no-ndi", action="store_true", help="do not replay the tracker")
-    p.add_argument("--fri", type=_address, metavar="[HOST:]PORT", help="the daemon's FRI port")
     p.add_argument(
-        "--clicker", type=_address, metavar="[HOST:]PORT", help="the daemon's clicker UDP port"
+        "--fri", "--fri-port", type=_address, metavar="[HOST:]PORT", help="the daemon's FRI port"
+    )
+    p.add_argument(
+        "--clicker",
+        "--clicker-port",
+        type=_address,
+        metavar="[HOST:]PORT",
+        help="the daemon's clicker UDP port",
     )
     p.add_argument(
         "--daemon", type=_address, metavar="[HOST:]PORT", help="the daemon's protocol port"
