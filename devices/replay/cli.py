@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
             token=args.token,
             session=args.session,
         )
-        replay = Replay(rec, ep, args.speed, report=err)
+        replay = Replay(rec, ep, args.speed, report=lambda text: err(f"replay: {text}"))
     except ReplayError as e:
         err(f"replay: error: {e}")
         return 1

@@ -230,9 +230,16 @@ class Replay:
             )
         if self.fri is not None:
             s2 = self.fri.stats
-            parts.append(f"fri {s2.sent}/{len(self.fri.messages)} sent, {s2.replies} replies")
+            parts.append(
+                f"fri {s2.sent}/{len(self.fri.messages)} sent (at most "
+                f"{s2.late_max_s * 1e3:.1f} ms late), {s2.replies} replies"
+            )
         if self.clicker is not None:
-            parts.append(f"clicker {self.clicker.stats.sent}/{len(self.clicker.messages)}")
+            s4 = self.clicker.stats
+            parts.append(
+                f"clicker {s4.sent}/{len(self.clicker.messages)} (at most "
+                f"{s4.late_max_s * 1e3:.1f} ms late)"
+            )
         if self.session is not None:
             s3 = self.session.stats
             parts.append(
