@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -107,6 +108,7 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
     fri_port, clicker_port = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
     daemon_port = free_port(socket.SOCK_STREAM)
     cfg_path = tmp_path / "replay.toml"
+    link = tmp_path / "ndi-tty"  # at x2 the config names a symlink to the pty instead
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -128,6 +130,7 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
             str(speed),
             "--start-timeout",
             "60",
+            *(["--ndi-link", str(link)] if speed != 1.0 else []),
         ],
         cwd=ROOT,
         stdout=subprocess.PIPE,
@@ -146,6 +149,8 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
         }
         cfg = load_config(cfg_path, overrides)
         assert cfg.devices.ndi.mode == "serial" and cfg.devices.iiwa.mode == "real"
+        if speed != 1.0:
+            assert cfg.devices.ndi.port == str(link) and link.is_symlink()
         assert cfg.devices.clicker.mode == "real" and not cfg.simulated
         cal = cfg.services.calibration  # type: ignore[attr-defined]
         assert cal.patient_registration is not None and cal.hmd_calibration is not None
@@ -159,6 +164,7 @@ async def test_a_recorded_session_replays_into_a_fresh_daemon_with_real_devices(
         out, err = proc.communicate()
         assert rc == 0, (out, err)
         assert f"replay: started (x{speed:g}" in out
+        assert not os.path.lexists(link)  # the replay removes its symlink when it ends
         last = [line for line in out.splitlines() if line.startswith("replay: ")][-1]
         assert all(part in last for part in ("ndi", "fri", "clicker", "session")), last
     finally:
