@@ -449,3 +449,66 @@ async def test_a_configured_registration_that_is_not_rigid_is_refused(
     d = await make_daemon(**{"services.calibration.patient_registration": bad})
     assert "patient_registration" in d.service_faults["calibration"]
     assert d.frames.edge("O_head", "MRI") is None
+
+
+def test_the_tracker_over_tcp_answers_recorded_commands_and_error01_to_others(
+    tmp_path: Path,
+) -> None:
+    from devices.ndi.crc import crc_hex
+    from server.recording import Recorder, bytes_spec
+
+    def cmd(body: bytes) -> bytes:
+        return body + crc_hex(body) + b"\r"
+
+    init, okay, ver = cmd(b"INIT:"), cmd(b"OKAY"), cmd(b"VER:4")
+    rec = Recorder(tmp_path / "rec")
+    rec.start()
+    tx, rx = (rec.channel(bytes_spec(f"/device/ndi/{w}")) for w in ("tx", "rx"))
+    t0 = time.time_ns()
+    rec.record(tx, init, t0)
+    rec.record(rx, okay[:3], t0 + 1_000_000)  # a reply read in two pieces
+    rec.record(rx, okay[3:], t0 + 2_000_000)
+    bx = cmd(b"BX:0801")
+    frame = b"\xc4\xa5\x01\x00" + b"\x00\x00" + b"\x00" + b"\x00\x00"  # length 1 (CRCs unchecked)
+    rec.record(tx, bx, t0 + 3_000_000)
+    rec.record(rx, frame, t0 + 4_000_000)
+    rec.close()
+    (path,) = rec.files()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "devices.sim_cli",
+            "replay",
+            str(path),
+            "--no-pty",
+            "--ndi-tcp",
+            "0",
+            "--start-timeout",
+            "20",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout is not None
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("replay: waiting"):
+                break
+        (addr,) = [ln.split()[-1] for ln in lines if ln.startswith("ndi tcp ")]
+        assert 'mode = "tcp"' in "".join(lines)
+        host, port = addr.rsplit(":", 1)
+        with socket.create_connection((host, int(port)), timeout=10) as s:
+            s.sendall(init + ver + bx)
+            got = b""
+            while len(got) < len(okay) + 12 + len(frame):
+                got += s.recv(100)
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+    assert got == okay + b"ERROR01" + crc_hex(b"ERROR01") + b"\r" + frame
+    assert "ndi: the recording has no reply to 'VER:4" in err

@@ -37,6 +37,7 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--ndi-tcp", type=int, metavar="PORT", help="also serve the tracker on TCP (0: any port)"
     )
+    p.add_argument("--no-pty", action="store_true", help="the tracker on TCP only (--ndi-tcp)")
     p.add_argument("--no-ndi", action="store_true", help="do not replay the tracker")
     p.add_argument(
         "--fri", "--fri-port", type=_address, metavar="[HOST:]PORT", help="the daemon's FRI port"
@@ -76,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         if not rec.messages:
             raise NothingToReplay(f"{args.file}: the recording holds no message")
         ep = Endpoints(
-            ndi_pty=not args.no_ndi,
+            ndi_pty=not args.no_ndi and not args.no_pty,
             ndi_link=args.ndi_link,
             ndi_tcp=None if args.no_ndi else args.ndi_tcp,
             fri=args.fri,
