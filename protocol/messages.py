@@ -49,6 +49,7 @@ from protocol.planning import (
     TrajectoryPreview,
 )
 from protocol.topics import (
+    AvatarMessage,
     CalibrationMessage,
     ClickerMessage,
     ExecutionMessage,
@@ -305,7 +306,8 @@ ServerMessage = Annotated[
     | TargetMessage
     | InstrumentPreviewMessage
     | PlanningMessage
-    | CalibrationMessage,
+    | CalibrationMessage
+    | AvatarMessage,
     Field(discriminator="type"),
 ]
 

@@ -304,6 +304,62 @@ class CalibrationMessage(TopicSample):
     session_id: str | None = Field(default=None, description="the session driving the run")
 
 
+# -- avatar (1.10): the operator's body as collision shapes ----------------------------------------
+class AvatarShape(WireModel):
+    """A sphere (one point, its centre) or a capsule (two points, its straight part); metres."""
+
+    name: Name = Field(description="head, torso, left_upper_arm, ..., or conservative")
+    kind: Literal["sphere", "capsule"]
+    source: Literal["measured", "ik", "estimated"] = Field(
+        description="what it rests on: measured joints, IK toward a measured wrist, or estimates"
+    )
+    radius: Float = Field(ge=0.0, description="metres, the safety margin included")
+    points: list[Vec3] = Field(min_length=1, max_length=2, description="in W")
+    points_base: list[Vec3] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=2,
+        description="the same points in robot_base, when the frame graph links W and robot_base",
+    )
+
+
+class AvatarSkeleton(WireModel):
+    """The estimated joint centres in W, for display."""
+
+    head: Vec3
+    neck: Vec3
+    shoulder_centre: Vec3
+    hip: Vec3
+    left_shoulder: Vec3
+    left_elbow: Vec3
+    left_wrist: Vec3
+    right_shoulder: Vec3
+    right_elbow: Vec3
+    right_wrist: Vec3
+
+
+class AvatarMessage(TopicSample):
+    """The ``avatar`` topic (latest): the lease holder's body from its newest headset sample.
+
+    ``stamp`` is the headset sample's time on the daemon's clock. When that sample is older than
+    the avatar's budget, ``stale`` is true, ``reason`` says why, and ``shapes`` is the one
+    conservative volume around the last head position (none before the first sample)."""
+
+    type: Literal["avatar"] = "avatar"
+    client: str = Field(default="", description="the headset's client name")
+    stale: Bool = False
+    reason: str = Field(default="", description="why the avatar is stale, as a sentence")
+    age_s: Float = Field(default=0.0, ge=0.0, description="age of the sample at publication")
+    shapes: list[AvatarShape] = Field(default_factory=list, max_length=16)
+    skeleton: AvatarSkeleton | None = Field(default=None, description="none when stale")
+    chest_yaw_source: Literal["hands", "head", ""] = ""
+    base_frame: Bool = Field(
+        default=False, description="true when every shape also carries points_base"
+    )
+    height_m: Float = Field(default=0.0, ge=0.0, description="the operator height used")
+    margin_m: Float = Field(default=0.0, ge=0.0, description="added to every radius")
+
+
 @dataclass(frozen=True)
 class Topic:
     name: str
@@ -347,6 +403,7 @@ TOPICS: dict[str, Topic] = {
         ),
         Topic("planning", PlanningMessage, "reliable", 8, description="planning jobs"),
         Topic("calibration", CalibrationMessage, "reliable", 9, description="calibration runs"),
+        Topic("avatar", AvatarMessage, "latest", 10, description="operator's collision shapes"),
     )
 }
 
@@ -363,10 +420,14 @@ TopicName = Literal[
     "instrument_preview",
     "planning",
     "calibration",
+    "avatar",
 ]
 
 __all__ = [
     "TOPICS",
+    "AvatarMessage",
+    "AvatarShape",
+    "AvatarSkeleton",
     "CalibrationMessage",
     "ClickerMessage",
     "ExecutionMessage",

@@ -23,6 +23,7 @@ FAMILIES: dict[int, str] = {
     "on the bulk lane, sim_clicker)",
     8: "planning (plan_request, trajectory_preview, edit_waypoint, cancel_plan, planning topic)",
     9: "calibration (calibration_start/sample/finish/cancel, hmd_marker, calibration topic)",
+    10: "avatar (the operator's collision shapes on the avatar topic)",
 }
 MINOR = max(FAMILIES)
 PACKED_HANDS_MINOR = 6  # from 1.6, hands may be sent packed (and are forwarded as they came)

@@ -88,6 +88,7 @@ LATEST_TOPICS = {
     "robot_state",
     "target",
     "instrument_preview",
+    "avatar",
 }
 
 

@@ -107,6 +107,8 @@ class AvatarSnapshot:
     stamp: float | None = None  # the newest operator head/hand sample
     separation_violated: bool = False  # closer than the protective separation distance
     swept_volume_intrusion: bool = False  # inside the plan's swept volume
+    located: bool = True  # False: the avatar cannot be placed in robot_base (no frame chain)
+    detail: str = ""  # the figures of a violation, for the operator (replaces the plain words)
 
 
 @dataclass(frozen=True)
@@ -258,10 +260,24 @@ def assess(inputs: SupervisorInputs, config: ExecutionConfig, now: float) -> tup
         lost, how = _age(av.stamp, now, c.avatar_budget, fut)
         if lost:
             fail(Cause.AVATAR, "avatar_lost", f"the operator's head/hand tracking: {how}")
-        if av.separation_violated:
-            fail(Cause.AVATAR, "separation", "the operator is closer than the separation distance")
+        elif not av.located:
+            fail(
+                Cause.AVATAR,
+                "avatar_unplaced",
+                "the operator's avatar cannot be placed beside the robot (no W <- robot_base)",
+            )
         if av.swept_volume_intrusion:
-            fail(Cause.AVATAR, "swept_volume", "the operator is inside the robot's swept volume")
+            fail(
+                Cause.AVATAR,
+                "swept_volume",
+                av.detail or "the operator is inside the robot's swept volume",
+            )
+        if av.separation_violated:
+            fail(
+                Cause.AVATAR,
+                "separation",
+                av.detail or "the operator is closer than the separation distance",
+            )
     return tuple(out)
 
 

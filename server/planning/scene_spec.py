@@ -150,10 +150,11 @@ class OperatorShape:
     T_base_shape: Array
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.radius) and 0.0 < self.radius <= 1.0):
-            raise InvalidScene(f"operator shape radius must be in (0, 1] m, got {self.radius}")
-        if not (np.isfinite(self.length) and 0.0 <= self.length <= 3.0):
-            raise InvalidScene(f"operator shape length must be in [0, 3] m, got {self.length}")
+        # up to the avatar's conservative volume for a tall operator with a wide margin
+        if not (np.isfinite(self.radius) and 0.0 < self.radius <= 2.0):
+            raise InvalidScene(f"operator shape radius must be in (0, 2] m, got {self.radius}")
+        if not (np.isfinite(self.length) and 0.0 <= self.length <= 4.0):
+            raise InvalidScene(f"operator shape length must be in [0, 4] m, got {self.length}")
         object.__setattr__(self, "T_base_shape", _pose(self.T_base_shape, "operator shape pose"))
 
     @classmethod

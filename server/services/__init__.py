@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from server.services.avatar import AvatarService
 from server.services.base import Service
 from server.services.calibration import CalibrationService
 from server.services.execution import ExecutionService
@@ -16,6 +17,7 @@ from server.services.slicer import SlicerService
 
 SERVICES: tuple[type[Service], ...] = (
     HmdService,
+    AvatarService,
     ExecutionService,
     NavigationService,
     CalibrationService,

@@ -14,6 +14,13 @@ Requests (protocol 1.5):
   re-validated against the robot's state now; then executed.
 - ``stop_motion`` (any client): brake to a stop now.
 
+Human-aware execution (plans that watch the operator's avatar, e.g. placements): at confirm the
+plan's swept path (its link capsules at samples every 2 cm of motion, ``operator_watch``) is built
+in a thread; on every update of the ``avatar`` service, while such a plan runs, the avatar's
+capsules in ``robot_base`` are checked against the links at the measured joints (the separation
+distance) and against the rest of the path (the swept volume). The result, with the avatar's
+stamp, is the supervisor's ``AvatarSnapshot``; a violation stops the robot like any other fault.
+
 Every preview, confirm, refusal, start, stop and fault is written to the store's audit log with the
 session and client; the ``execution`` topic reports each state change and progress at
 ``progress_hz``.
@@ -24,7 +31,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import time
 from collections.abc import Awaitable, Callable
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -63,12 +72,16 @@ from server.execution import (
     plan_joint_move,
 )
 from server.execution.lifecycle import UnknownPlan
+from server.execution.operator_watch import RobotCapsules, SweptPath, WatchResult, watch
+from server.execution.supervisor import AvatarSnapshot
 from server.lease import LeaseChanged
 from server.routing import Request, Rule
 from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
 
 if TYPE_CHECKING:
     from server.devices.iiwa import IiwaService
+    from server.planning.robot import Kinematics
+    from server.services.avatar import AvatarService, AvatarState
 
 
 Revalidate = Callable[[Plan], Awaitable[Reason | None]]
@@ -137,6 +150,14 @@ class ExecutionService(Service):
         self._revalidate: dict[str, Revalidate] = {}
         self.stops = 0
         self.audit_errors = 0
+        # the operator watch (plans with watch_avatar)
+        self._avatar: AvatarService | None = None
+        self._kin: Kinematics | None = None
+        self._robot: RobotCapsules | None = None
+        self._paths: dict[str, SweptPath] = {}  # the confirmed (or confirming) plan's path
+        self._watch: tuple[str, WatchResult | None, bool] | None = None  # plan, result, located
+        self.watch_checks = 0
+        self.watch_us: list[float] = []  # the last 256 check times (thread CPU), microseconds
 
     def __repr__(self) -> str:
         return f"<ExecutionService {self.supervisor!r} executing={self._executing}>"
@@ -158,6 +179,14 @@ class ExecutionService(Service):
         self._iiwa = iiwa
         period = iiwa.config.send_period_ms / 1000.0
         self.core = self.config.core(command_period=period)
+        avatar = ctx.service("avatar")
+        if avatar is not None:
+            from server.services.avatar import AvatarService
+
+            assert isinstance(avatar, AvatarService)
+            self._avatar = avatar
+            # one budget: the avatar turns stale exactly when the supervisor calls it lost
+            self.core = replace(self.core, avatar_budget=avatar.config.stale_after_s)
         self.supervisor = SafetySupervisor(self.core)
         self.lifecycle = PlanLifecycle(self.core)
         iiwa.motion_authorised = self.supervisor.heartbeat_allowed
@@ -165,6 +194,8 @@ class ExecutionService(Service):
             ctx.events.subscribe(LeaseChanged, self._on_lease),
             ctx.events.subscribe(MarkerLost, self._on_urgent),
         ]
+        if self._avatar is not None:
+            self._unsubscribe.append(self._avatar.add_listener(self._on_avatar))
         self._task = asyncio.create_task(self._loop(), name="execution")
 
     async def stop(self) -> None:
@@ -185,7 +216,11 @@ class ExecutionService(Service):
         if self._iiwa is None:
             return ServiceStatus("unavailable", False, detail="no robot: devices.iiwa is off")
         d = self.supervisor.last
-        counters = {"stops": self.stops, "audit_errors": self.audit_errors}
+        counters = {
+            "stops": self.stops,
+            "audit_errors": self.audit_errors,
+            "operator_checks": self.watch_checks,
+        }
         if self._executing is not None:
             return ServiceStatus("executing", True, detail=self._executing, counters=counters)
         if isinstance(d, Stop):
@@ -227,7 +262,93 @@ class ExecutionService(Service):
             patient_marker=_edge_stamp(ctx, "O_head"),
             tool_marker=_edge_stamp(ctx, "O_tool"),
             deviation=deviation,
+            avatar=self._avatar_snapshot(None if active is None else active.plan_id),
         )
+
+    # -- the operator watch --------------------------------------------------------------------
+    def _avatar_snapshot(self, plan_id: str | None = None) -> AvatarSnapshot:
+        """The avatar's stamp and the last watch result for the executing (or ``plan_id``)."""
+        if self._avatar is None:
+            return AvatarSnapshot()
+        state = self._avatar.state
+        plan_id = plan_id or self._executing
+        w = self._watch
+        if w is None or plan_id is None or w[0] != plan_id:
+            return AvatarSnapshot(stamp=state.stamp)
+        _, result, located = w
+        if result is None:
+            return AvatarSnapshot(stamp=state.stamp, located=located)
+        return AvatarSnapshot(
+            stamp=state.stamp,
+            separation_violated=result.separation_violated,
+            swept_volume_intrusion=result.intrusion,
+            located=located,
+            detail=result.message(self._separation()),
+        )
+
+    def _separation(self) -> float:
+        return 0.0 if self._avatar is None else self._avatar.config.separation_m
+
+    def _robot_capsules(self) -> tuple[Kinematics, RobotCapsules]:
+        if self._kin is None or self._robot is None:
+            from server.planning.robot import LINK_CAPSULES, Kinematics
+
+            self._kin = Kinematics()
+            self._robot = RobotCapsules.of(
+                [(int(c.link.split("_")[1]), c.a, c.b, c.radius, c.link) for c in LINK_CAPSULES]
+            )
+        return self._kin, self._robot
+
+    def build_path(self, plan: Plan, step: float = 0.02) -> SweptPath:
+        """The plan's swept path (forward kinematics per trajectory sample): run in a thread."""
+        from server.planning.robot import Kinematics
+
+        _, robot = self._robot_capsules()
+        kin = Kinematics()  # its own pin.Data: this runs beside the event loop's
+        traj = plan.trajectory
+        poses = np.array([kin.link_poses(q) for q in traj.positions])
+        return SweptPath.build(traj.times, poses, robot, step)
+
+    def _check_operator(self, plan_id: str, t: float) -> None:
+        """Watch ``plan_id`` at ``t`` s along it against the avatar now; keep the result."""
+        assert self._avatar is not None
+        path = self._paths.get(plan_id)
+        state = self._avatar.state
+        st = self._iiwa.latest() if self._iiwa is not None else None
+        if path is None or st is None:
+            self._watch = (plan_id, None, True)
+            return
+        if not state.shapes_base:
+            # None: no W <- robot_base to place the avatar (fails closed); empty: no headset
+            # sample yet (the supervisor already calls the avatar lost)
+            self._watch = (plan_id, None, state.shapes_base is not None)
+            return
+        from server.avatar import CapsuleSet
+
+        t0 = time.thread_time()
+        kin, robot = self._robot_capsules()
+        now = robot.place(kin.link_poses(np.asarray(st.snapshot.q, dtype=np.float64)))
+        result = watch(CapsuleSet.from_shapes(state.shapes_base), now, path, t, self._separation())
+        self.watch_checks += 1
+        self.watch_us.append((time.thread_time() - t0) * 1e6)
+        del self.watch_us[:-256]
+        self._watch = (plan_id, result, True)
+
+    def _on_avatar(self, state: AvatarState) -> None:
+        plan_id = self._executing
+        if plan_id is None or plan_id not in self._paths:
+            return
+        ctx = self._ctx
+        assert ctx is not None
+        try:
+            p = self.lifecycle.progress(plan_id, ctx.clock())
+            # the robot may trail its planned pace: keep a tenth of a second behind in the path
+            t = max(0.0, self.lifecycle.plan(plan_id).trajectory.duration - p.time_left - 0.1)
+            self._check_operator(plan_id, t)
+        except Exception:
+            ctx.log.exception("execution: the operator watch failed; braking")
+            self._watch = (plan_id, None, False)
+        self._step()
 
     # -- the supervisor loop -------------------------------------------------------------------
     async def _loop(self) -> None:
@@ -401,6 +522,7 @@ class ExecutionService(Service):
         assert ctx is not None
         msg = req.msg
         check = self._revalidate.get(msg.plan_id)
+        await self._prepare_watch(msg.plan_id)
         scene_fault = None
         if check is not None and self.lifecycle.latest == msg.plan_id:
             try:
@@ -409,12 +531,13 @@ class ExecutionService(Service):
                 ctx.log.exception("execution: re-validation of %s failed", msg.plan_id)
                 scene_fault = Reason("revalidation_failed", f"{type(e).__name__}: {e}")
         now = ctx.clock()
+        inputs = replace(self.inputs(now), avatar=self._avatar_snapshot(msg.plan_id))
         result = self.lifecycle.confirm(
             msg.plan_id,
             session=req.session.session_id,
             client=req.session.client,
             lease_generation=msg.lease_generation,
-            inputs=self.inputs(now),
+            inputs=inputs,
             now=now,
             scene_fault=scene_fault,
         )
@@ -438,6 +561,24 @@ class ExecutionService(Service):
         self._flush_audit()
         self._publish_progress(msg.plan_id, ctx.clock())
         return ExecutionStarted(plan_id=msg.plan_id, duration_s=started.duration)
+
+    async def _prepare_watch(self, plan_id: str) -> None:
+        """For a plan that watches the avatar: its swept path, and the check at its start (the
+        lifecycle's confirm then sees the operator inside the path, or too close, and refuses)."""
+        if self._avatar is None or self.lifecycle.latest != plan_id:
+            return
+        try:
+            plan = self.lifecycle.plan(plan_id)
+        except UnknownPlan:
+            return
+        if not plan.watch_avatar:
+            return
+        if plan_id not in self._paths:
+            self._robot_capsules()  # load the model once, before the thread needs it
+            path = await asyncio.to_thread(self.build_path, plan)
+            keep = {k: v for k, v in self._paths.items() if k == self._executing}
+            self._paths = {**keep, plan_id: path}
+        self._check_operator(plan_id, 0.0)
 
     def _on_stop(self, req: Request[StopMotion]) -> StopAck:
         plan = self._executing

@@ -6,9 +6,15 @@ clock estimate from ``time_probe`` round trips; the arrival time until it has on
 than arrival), and expires ``stale_after_s`` after the last sample: when the headset stops
 streaming (or disconnects) the overlay chain is reported expired, never available with a growing
 age.
+
+Other services hear every accepted sample through :meth:`HmdService.add_listener` (the avatar
+service does): a plain callback on the event loop with the sample and its daemon-time stamp.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
 
 from pydantic import Field
 
@@ -26,6 +32,19 @@ class HmdConfig(ServiceConfig):
     )
 
 
+@dataclass(frozen=True)
+class HmdSample:
+    """One accepted ``hmd_pose`` of the lease holder, for listeners."""
+
+    msg: HmdPose  # head and hands in W, as received
+    stamp: float  # the headset's stamp on the daemon's clock (never later than ``received``)
+    received: float  # arrival on the daemon's clock
+    client: str  # the headset's client name
+
+
+HmdListener = Callable[[HmdSample], None]
+
+
 class HmdService(Service):
     name = "hmd"
     Config = HmdConfig
@@ -37,6 +56,8 @@ class HmdService(Service):
         self.mapped = 0  # samples stamped by the client's clock (mapped), not by arrival
         self._last: float | None = None
         self.latest: HmdPose | None = None  # the last sample (head and hands in W), at ``_last``
+        self._listeners: list[HmdListener] = []
+        self.listener_errors = 0
 
     async def start(self, ctx: ServiceContext) -> None:
         self._ctx = ctx
@@ -80,6 +101,25 @@ class HmdService(Service):
         self.received += 1
         self._last = now
         self.latest = msg
+        if self._listeners:
+            sample = HmdSample(msg, stamp, now, req.session.client)
+            for fn in list(self._listeners):
+                try:
+                    fn(sample)
+                except Exception:  # one listener's bug never refuses the headset's sample
+                    self.listener_errors += 1
+                    ctx.log.exception("hmd: a sample listener failed")
+
+    def add_listener(self, fn: HmdListener) -> Callable[[], None]:
+        """Call ``fn`` with every accepted sample (on the event loop: it must be quick); returns
+        the function that removes it."""
+        self._listeners.append(fn)
+
+        def remove() -> None:
+            if fn in self._listeners:
+                self._listeners.remove(fn)
+
+        return remove
 
     def latest_fresh(self) -> HmdPose | None:
         """The last sample, unless it is older than ``stale_after_s`` (or there is none)."""
@@ -104,4 +144,8 @@ class HmdService(Service):
         return ServiceStatus("receiving", True, counters=self._counters())
 
     def _counters(self) -> dict[str, int]:
-        return {"received": self.received, "stamped_by_client_clock": self.mapped}
+        return {
+            "received": self.received,
+            "stamped_by_client_clock": self.mapped,
+            "listener_errors": self.listener_errors,
+        }

@@ -28,6 +28,12 @@ proximal joint, ``palm_radius_m``) and one capsule per finger (proximal joint to
 radius plus ``hand_padding_m``). Each pair with the robot is padded by ``margins.operator``.
 Without a fresh sample, or without ``robot_base <- W``, the plan has no operator shapes (the
 preview says how many it used).
+
+When the ``avatar`` service runs, the operator's shapes are its latest ones instead (head sphere,
+torso, arm and hand capsules, margin included, in ``robot_base``; or its conservative volume when
+the headset's data is stale), and placement plans watch the avatar during execution
+(``watch_avatar``: the execution service stops them when the operator comes too close or enters
+the rest of the path). The hand capsules above are the fallback when it is off.
 """
 
 from __future__ import annotations
@@ -710,9 +716,25 @@ class PlanningService(Service):
                 f"the patient's anatomy cannot be placed (no registration chain): {e}",
             ) from None
 
+    def _avatar(self) -> Any:
+        assert self._ctx is not None
+        avatar = self._ctx.service("avatar")
+        return avatar if callable(getattr(avatar, "fresh_state", None)) else None
+
     def _operator(self) -> tuple[OperatorShape, ...]:
         ctx = self._ctx
         assert ctx is not None
+        avatar = self._avatar()
+        if avatar is not None:
+            from server.planning.scene_spec import OperatorShape
+
+            base = avatar.fresh_state().shapes_base
+            return tuple(
+                OperatorShape.sphere(s.a, s.radius)
+                if s.kind == "sphere" or np.linalg.norm(s.b - s.a) < 1e-4
+                else OperatorShape.capsule(s.a, s.b, s.radius)
+                for s in base or ()
+            )
         hmd = ctx.service("hmd")
         latest = getattr(hmd, "latest_fresh", None)
         sample = latest() if callable(latest) else None
@@ -918,7 +940,13 @@ class PlanningService(Service):
         assert ctx is not None
         execution = self._execution()
         traj = result.plan.trajectory
-        plan = make_plan("placement", traj, traj.positions[0], label=owned.procedure)
+        plan = make_plan(
+            "placement",
+            traj,
+            traj.positions[0],
+            label=owned.procedure,
+            watch_avatar=self._avatar() is not None,
+        )
         execution.submit(
             plan,
             req.session.session_id,
