@@ -1,0 +1,179 @@
+"""Human-aware execution over the protocol: the operator reaches into a confirmed placement's path.
+
+``ramsd`` with the simulated robot and tracker and the planner's stand-in TMS scene; the stub
+client plays the headset (a standing operator streamed at 60 Hz, hands packed) and the operator's
+requests. The truth is the simulated world: the operator's true shapes are the avatar of the
+streamed sample without margin, placed by the true ``robot_base <- W``; the robot's are its link
+capsules at the simulated joints.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import pytest
+import pytest_asyncio
+
+from clients.unity_stub import motion, planning
+from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS, hmd_pose_message
+from protocol.messages import HmdPose
+from server import transforms as tf
+from server.app import Daemon
+from server.avatar import BodyDimensions, CapsuleSet, avatar_from_hmd, minimum_separation, transform
+from server.planning import scenarios
+from server.planning.robot import LINK_CAPSULES, Kinematics
+from server.services.avatar import _hand
+from server.wire import matrix_of
+from tests import robot_rig as rig
+from tests.waiting import until
+
+pytestmark = [pytest.mark.timeout(180), pytest.mark.asyncio(loop_scope="module")]
+
+STAND_IN = {
+    "services.planning.scenario_meshes": "stand_in",
+    "services.planning.warm_up": True,
+    "services.navigation.enabled": False,
+}
+TRUE_DIMS = BodyDimensions.for_height(1.75, 0.0)  # the operator's body, no margin
+
+
+@pytest_asyncio.fixture(scope="module", loop_scope="module")
+async def daemon(tmp_path_factory: pytest.TempPathFactory) -> AsyncIterator[Daemon]:
+    async with rig.simulated_daemon(tmp_path_factory.mktemp("avatar_exec"), **STAND_IN) as d:
+        yield d
+
+
+@dataclass
+class Headset:
+    """Streams the standing operator; ``right`` (W) overrides the right wrist when set."""
+
+    right: tuple[float, float, float] | None = None
+    sent: list[dict[str, Any]] = field(default_factory=list)
+    running: bool = True
+
+    def message(self, t: float) -> dict[str, Any]:
+        pose = SCENARIOS["standing"](t, DEFAULT_PATIENT_IN_W)
+        if self.right is not None:
+            pose = replace(pose, right_wrist=self.right, curl=0.6)
+        now = time.time()
+        msg = hmd_pose_message(pose, now, packed=True)
+        msg["head"]["stamp"] = now
+        return msg
+
+    async def run(self, op: Any, rate: float = 60.0) -> None:
+        t0 = time.monotonic()
+        while self.running:
+            msg = self.message(time.monotonic() - t0)
+            await op.send(msg)
+            self.sent.append(msg)
+            del self.sent[:-4]
+            await asyncio.sleep(1.0 / rate)
+
+
+def true_operator(msg: dict[str, Any], T_base_W: np.ndarray) -> CapsuleSet:
+    m = HmdPose.model_validate(msg)
+    av = avatar_from_hmd(
+        matrix_of(m.head), _hand(m.left, "left"), _hand(m.right, "right"), TRUE_DIMS
+    )
+    return CapsuleSet.from_shapes(transform(av, T_base_W, "robot_base").shapes)
+
+
+def robot_links(kin: Kinematics, q: np.ndarray) -> CapsuleSet:
+    P = kin.link_poses(q)
+    a, b, r = [], [], []
+    for c in LINK_CAPSULES:
+        T = P[int(c.link.split("_")[1])]
+        a.append(T[:3, :3] @ np.asarray(c.a) + T[:3, 3])
+        b.append(T[:3, :3] @ np.asarray(c.b) + T[:3, 3])
+        r.append(c.radius)
+    return CapsuleSet.of(a, b, r, [c.link for c in LINK_CAPSULES])
+
+
+def sim_q(d: Daemon) -> np.ndarray:
+    assert d.world is not None
+    return np.asarray(d.world.joint_positions(), dtype=np.float64)
+
+
+def pose_msg(T: np.ndarray) -> dict[str, Any]:
+    p, q = tf.to_pos_quat(T)
+    return {"position": p, "orientation": q, "frame": "robot_base"}
+
+
+async def test_an_operator_reaching_into_the_path_stops_the_placement_before_contact(
+    daemon: Daemon,
+) -> None:
+    d = daemon
+    assert d.world is not None
+    target = scenarios.tms_targets(builtin=False, stride=4)[0].T_base_tcp
+    T_base_W_true = tf.invert(d.world.T_N_robot_base) @ d.world.T_N_W
+    kin = Kinematics()
+    headset = Headset()
+    async with rig.operator(d.port) as op:
+        await op.subscribe("execution")
+        stream = asyncio.ensure_future(headset.run(op))
+        try:
+            await until(
+                lambda: not d.services["avatar"].state.stale,  # type: ignore[attr-defined]
+                10.0,
+                "a fresh avatar",
+            )
+            preview = await planning.plan(op, pose=pose_msg(target))
+            assert preview["operator_shapes"] == 8  # the avatar's sphere and seven capsules
+            operator = next(c for c in preview["clearances"] if c["obstacle"] == "operator")
+            assert operator["distance_m"] > 0.0
+            # the point the flange passes two thirds of the way, in W (the true chain)
+            s = preview["samples"][2 * len(preview["samples"]) // 3]
+            p_base = tf.from_pos_quat(s["links"][-1]["p"], s["links"][-1]["q"])[:3, 3]
+            p_W = (tf.invert(T_base_W_true) @ np.append(p_base, 1.0))[:3]
+            rest = np.array(SCENARIOS["standing"](0.0, DEFAULT_PATIENT_IN_W).right_wrist)
+            q0 = sim_q(d)
+            await motion.confirm(op, preview)
+            await until(lambda: np.max(np.abs(sim_q(d) - q0)) > 0.01, 10.0, "the robot moving")
+            # the right hand reaches toward that point at 0.8 m/s, the true distance watched
+            closest = np.inf
+            reach = float(np.linalg.norm(p_W - rest))
+            t_reach = time.monotonic()
+            ex = d.services["execution"]
+            plan_id = preview["plan_id"]
+            while ex.plan_state(plan_id).value == "executing":  # type: ignore[attr-defined]
+                k = min(1.0, 0.8 * (time.monotonic() - t_reach) / reach)
+                headset.right = tuple(rest + k * (p_W - rest))  # type: ignore[assignment]
+                if headset.sent:
+                    ours = true_operator(headset.sent[-1], T_base_W_true)
+                    dist = minimum_separation(ours, robot_links(kin, sim_q(d))).distance
+                    closest = min(closest, dist)
+                await asyncio.sleep(0.005)
+                assert time.monotonic() - t_reach < 30.0, "the plan neither stopped nor ended"
+            state = ex.lifecycle.status(plan_id)  # type: ignore[attr-defined]
+            assert state.state.value == "stopped", state
+            assert state.code in ("swept_volume", "separation"), state
+            sub = op.subscription("execution")
+            assert sub is not None
+            m = await sub.next(timeout=5.0)
+            while m["plan_id"] != plan_id or m["state"] != "stopped":
+                m = await sub.next(timeout=5.0)
+            assert m["code"] == state.code and "operator" in m["message"], m
+            # the robot brakes to rest; the true distance is watched until it is still
+            q_rest = await rig.at_rest(lambda: sim_q(d))
+            ours = true_operator(headset.sent[-1], T_base_W_true)
+            closest = min(closest, minimum_separation(ours, robot_links(kin, q_rest)).distance)
+            print(f"\nminimum true distance operator-robot: {closest * 1000:.1f} mm ({m['code']})")
+            assert closest > 0.0, f"contact: {closest * 1000:.1f} mm"
+            assert np.max(np.abs(q_rest - np.asarray(preview["goal"]))) > 0.01  # not at goal
+            # the hand withdraws: nothing moves without a new confirm
+            headset.right = None
+            await asyncio.sleep(0.5)
+            np.testing.assert_allclose(sim_q(d), q_rest, atol=1e-6)
+            with contextlib.suppress(Exception):
+                await motion.confirm(op, preview)  # the stopped plan cannot be confirmed again
+            await asyncio.sleep(0.3)
+            np.testing.assert_allclose(sim_q(d), q_rest, atol=1e-6)
+        finally:
+            headset.running = False
+            await stream
