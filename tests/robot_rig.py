@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import time
 from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from clients.unity_stub.client import StubClient
+from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS, hmd_pose_message
 from devices.iiwa.messages import SessionState
 from server.app import Daemon
 from server.config import load_config
@@ -85,3 +88,30 @@ async def at_rest(q: Callable[[], np.ndarray], timeout: float = 15.0) -> np.ndar
         last = now
         assert loop.time() < end, "the robot did not come to rest"
     return last
+
+
+@dataclass
+class Headset:
+    """Streams the standing operator; ``right`` (W) overrides the right wrist when set."""
+
+    right: tuple[float, float, float] | None = None
+    sent: list[dict[str, Any]] = field(default_factory=list)
+    running: bool = True
+
+    def message(self, t: float) -> dict[str, Any]:
+        pose = SCENARIOS["standing"](t, DEFAULT_PATIENT_IN_W)
+        if self.right is not None:
+            pose = replace(pose, right_wrist=self.right, curl=0.6)
+        now = time.time()
+        msg = hmd_pose_message(pose, now, packed=True)
+        msg["head"]["stamp"] = now
+        return msg
+
+    async def run(self, op: Any, rate: float = 60.0) -> None:
+        t0 = time.monotonic()
+        while self.running:
+            msg = self.message(time.monotonic() - t0)
+            await op.send(msg)
+            self.sent.append(msg)
+            del self.sent[:-4]
+            await asyncio.sleep(1.0 / rate)

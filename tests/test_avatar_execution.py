@@ -13,7 +13,6 @@ import asyncio
 import contextlib
 import time
 from collections.abc import AsyncIterator
-from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -21,7 +20,7 @@ import pytest
 import pytest_asyncio
 
 from clients.unity_stub import motion, planning
-from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS, hmd_pose_message
+from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS
 from protocol.messages import HmdPose
 from server import transforms as tf
 from server.app import Daemon
@@ -47,33 +46,6 @@ TRUE_DIMS = BodyDimensions.for_height(1.75, 0.0)  # the operator's body, no marg
 async def daemon(tmp_path_factory: pytest.TempPathFactory) -> AsyncIterator[Daemon]:
     async with rig.simulated_daemon(tmp_path_factory.mktemp("avatar_exec"), **STAND_IN) as d:
         yield d
-
-
-@dataclass
-class Headset:
-    """Streams the standing operator; ``right`` (W) overrides the right wrist when set."""
-
-    right: tuple[float, float, float] | None = None
-    sent: list[dict[str, Any]] = field(default_factory=list)
-    running: bool = True
-
-    def message(self, t: float) -> dict[str, Any]:
-        pose = SCENARIOS["standing"](t, DEFAULT_PATIENT_IN_W)
-        if self.right is not None:
-            pose = replace(pose, right_wrist=self.right, curl=0.6)
-        now = time.time()
-        msg = hmd_pose_message(pose, now, packed=True)
-        msg["head"]["stamp"] = now
-        return msg
-
-    async def run(self, op: Any, rate: float = 60.0) -> None:
-        t0 = time.monotonic()
-        while self.running:
-            msg = self.message(time.monotonic() - t0)
-            await op.send(msg)
-            self.sent.append(msg)
-            del self.sent[:-4]
-            await asyncio.sleep(1.0 / rate)
 
 
 def true_operator(msg: dict[str, Any], T_base_W: np.ndarray) -> CapsuleSet:
@@ -113,7 +85,7 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
     target = scenarios.tms_targets(builtin=False, stride=4)[0].T_base_tcp
     T_base_W_true = tf.invert(d.world.T_N_robot_base) @ d.world.T_N_W
     kin = Kinematics()
-    headset = Headset()
+    headset = rig.Headset()
     async with rig.operator(d.port) as op:
         await op.subscribe("execution")
         stream = asyncio.ensure_future(headset.run(op))

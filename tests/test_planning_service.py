@@ -270,14 +270,18 @@ async def test_a_hand_moved_into_the_path_after_the_preview_refuses_the_confirm(
         with pytest.raises(StubError) as e:
             await motion.confirm(op, preview)
         assert e.value.code == "refused"
-        assert e.value.message.startswith("scene: the motion now collides"), e.value.message
+        # the planning scene's re-check, or (the avatar service on) the execution service's
+        # operator watch at confirm: the hand's arm is in the path
+        assert e.value.message.startswith(
+            ("scene: the motion now collides", "inputs_unhealthy: the operator's")
+        ), e.value.message
         assert "operator" in e.value.message
         sub = op.subscription("execution")
         assert sub is not None
         m = await sub.next(timeout=5.0)
         while m["plan_id"] != preview["plan_id"] or m["state"] == "previewed":
             m = await sub.next(timeout=5.0)
-        assert (m["state"], m["code"]) == ("refused", "scene")
+        assert m["state"] == "refused" and m["code"] in ("scene", "inputs_unhealthy"), m
         await asyncio.sleep(0.2)
         np.testing.assert_allclose(sim_q(d), q0, atol=1e-6)  # nothing moved
         # planned again with the hand there: the plan goes around it (or says why not)
@@ -294,6 +298,12 @@ async def test_a_hand_moved_into_the_path_after_the_preview_refuses_the_confirm(
             assert operator["distance_m"] > 0.0
         # the hand leaves: the next samples carry none
         await op.send({"type": "hmd_pose", "stamp": time.time(), "head": head})
+    # the headset falls silent: planning plans around the lost operator's conservative volume
+    # for two seconds, then takes them to have left the scene
+    avatar = d.services["avatar"]
+    await until(lambda: avatar.state.stale, 5.0, "the avatar to turn stale")  # type: ignore[attr-defined]
+    assert [s.name for s in avatar.planning_shapes()] == ["conservative"]  # type: ignore[attr-defined]
+    await until(lambda: avatar.planning_shapes() == (), 5.0, "the operator out of the scene")  # type: ignore[attr-defined]
     assert (stats.revalidations, stats.revalidation_refusals) == (before[0] + 1, before[1] + 1)
 
 
@@ -343,9 +353,13 @@ async def test_plan_preview_confirm_places_the_coil_and_the_tracker_follows(
     d = daemon
     target = targets[0].T_base_tcp
     q0 = sim_q(d)
+    headset = rig.Headset()  # placements watch the operator's avatar: the headset streams
     async with rig.operator(d.port) as op:
         await op.subscribe("execution")
+        stream = asyncio.ensure_future(headset.run(op))
+        await until(lambda: not d.services["avatar"].state.stale, 10.0, "a fresh avatar")  # type: ignore[attr-defined]
         preview = await planning.plan(op, pose=pose_msg(target))
+        assert preview["operator_shapes"] == 8  # the avatar's sphere and seven capsules
         assert preview["type"] == "trajectory_preview" and len(preview["plan_id"]) == 16
         # the preview: times from 0, the final TCP at the target, the approach split
         samples = preview["samples"]
@@ -376,7 +390,10 @@ async def test_plan_preview_confirm_places_the_coil_and_the_tracker_follows(
         started = await motion.confirm(op, preview)
         assert started["plan_id"] == preview["plan_id"]
         final = await motion.follow(op, preview["plan_id"], timeout=60.0)
-        assert final["state"] == "done"
+        headset.running = False
+        await stream
+        assert final["state"] == "done", final
+        assert d.services["execution"].watch_checks > 10  # type: ignore[attr-defined]
     q = await rig.at_rest(lambda: sim_q(d))
     np.testing.assert_allclose(q, preview["goal"], atol=2e-3)
     # the tracker sees the tool marker where the flange now is

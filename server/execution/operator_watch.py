@@ -163,22 +163,25 @@ class WatchResult:
     intrusion_at: float | None  # s along the trajectory of the first overlapping sample
     intrusion_pair: tuple[str, str] | None
 
-    def message(self, separation: float) -> str:
-        """The operator's sentence for what this result violates ("" if nothing)."""
-        parts = []
-        if self.intrusion and self.intrusion_at is not None and self.intrusion_pair:
-            who, link = self.intrusion_pair
-            parts.append(
-                f"the operator's {who} is inside the robot's path ({link.split('@')[0]} at "
-                f"t = {self.intrusion_at:.2f} s)"
-            )
-        if self.separation_violated:
-            who, link = self.closest
-            parts.append(
-                f"the operator's {who} is {self.separation * 1000:.0f} mm from {link} "
-                f"(separation distance {separation * 1000:.0f} mm)"
-            )
-        return "; ".join(parts)
+    def swept_message(self) -> str:
+        """The operator's sentence for an intrusion ("" if none)."""
+        if not self.intrusion or self.intrusion_at is None or self.intrusion_pair is None:
+            return ""
+        who, link = self.intrusion_pair
+        return (
+            f"the operator's {who} is inside the robot's path ({link.split('@')[0]} at "
+            f"t = {self.intrusion_at:.2f} s)"
+        )
+
+    def separation_message(self, separation: float) -> str:
+        """The operator's sentence for a separation violation ("" if none)."""
+        if not self.separation_violated:
+            return ""
+        who, link = self.closest
+        return (
+            f"the operator's {who} is {self.separation * 1000:.0f} mm from {link} "
+            f"(separation distance {separation * 1000:.0f} mm)"
+        )
 
 
 def watch(

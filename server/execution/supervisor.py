@@ -108,7 +108,8 @@ class AvatarSnapshot:
     separation_violated: bool = False  # closer than the protective separation distance
     swept_volume_intrusion: bool = False  # inside the plan's swept volume
     located: bool = True  # False: the avatar cannot be placed in robot_base (no frame chain)
-    detail: str = ""  # the figures of a violation, for the operator (replaces the plain words)
+    swept_detail: str = ""  # the figures of an intrusion, for the operator
+    separation_detail: str = ""  # the figures of a separation violation
 
 
 @dataclass(frozen=True)
@@ -270,13 +271,13 @@ def assess(inputs: SupervisorInputs, config: ExecutionConfig, now: float) -> tup
             fail(
                 Cause.AVATAR,
                 "swept_volume",
-                av.detail or "the operator is inside the robot's swept volume",
+                av.swept_detail or "the operator is inside the robot's swept volume",
             )
         if av.separation_violated:
             fail(
                 Cause.AVATAR,
                 "separation",
-                av.detail or "the operator is closer than the separation distance",
+                av.separation_detail or "the operator is closer than the separation distance",
             )
     return tuple(out)
 

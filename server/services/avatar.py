@@ -55,6 +55,10 @@ if TYPE_CHECKING:
     from server.services.hmd import HmdSample
 
 AVATAR_MINOR = 10  # the protocol family of the avatar topic
+PLAN_AROUND_LOST_S = 2.0
+"""How long planning keeps planning around the conservative volume of a lost headset; after
+that the operator is taken to have left the scene (as before the first sample). Execution is not
+affected: a plan that watches the avatar needs a fresh one."""
 
 
 class AvatarConfig(ServiceConfig):
@@ -245,6 +249,19 @@ class AvatarService(Service):
                 self._listeners.remove(fn)
 
         return remove
+
+    def planning_shapes(self) -> tuple[Shape, ...]:
+        """The shapes in robot_base for the planning scene: the avatar's, or the conservative
+        volume for ``PLAN_AROUND_LOST_S`` after the headset went silent; else none."""
+        s = self.fresh_state()
+        if s.shapes_base is None:
+            return ()
+        if s.stale and (
+            self._ctx is None
+            or s.age(self._ctx.clock()) > self.config.stale_after_s + PLAN_AROUND_LOST_S
+        ):
+            return ()
+        return s.shapes_base
 
     def fresh_state(self) -> AvatarState:
         """:attr:`state`, turned stale first if its sample has aged past the budget."""

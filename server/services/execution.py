@@ -283,7 +283,8 @@ class ExecutionService(Service):
             separation_violated=result.separation_violated,
             swept_volume_intrusion=result.intrusion,
             located=located,
-            detail=result.message(self._separation()),
+            swept_detail=result.swept_message(),
+            separation_detail=result.separation_message(self._separation()),
         )
 
     def _separation(self) -> float:

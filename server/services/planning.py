@@ -30,10 +30,10 @@ Without a fresh sample, or without ``robot_base <- W``, the plan has no operator
 preview says how many it used).
 
 When the ``avatar`` service runs, the operator's shapes are its latest ones instead (head sphere,
-torso, arm and hand capsules, margin included, in ``robot_base``; or its conservative volume when
-the headset's data is stale), and placement plans watch the avatar during execution
-(``watch_avatar``: the execution service stops them when the operator comes too close or enters
-the rest of the path). The hand capsules above are the fallback when it is off.
+torso, arm and hand capsules, margin included, in ``robot_base``; or its conservative volume for
+two seconds after the headset's data went stale), and placement plans watch the avatar during
+execution (``watch_avatar``: the execution service stops them when the operator comes too close
+or enters the rest of the path). The hand capsules above are the fallback when it is off.
 """
 
 from __future__ import annotations
@@ -719,7 +719,7 @@ class PlanningService(Service):
     def _avatar(self) -> Any:
         assert self._ctx is not None
         avatar = self._ctx.service("avatar")
-        return avatar if callable(getattr(avatar, "fresh_state", None)) else None
+        return avatar if callable(getattr(avatar, "planning_shapes", None)) else None
 
     def _operator(self) -> tuple[OperatorShape, ...]:
         ctx = self._ctx
@@ -728,12 +728,12 @@ class PlanningService(Service):
         if avatar is not None:
             from server.planning.scene_spec import OperatorShape
 
-            base = avatar.fresh_state().shapes_base
+            base = avatar.planning_shapes()
             return tuple(
                 OperatorShape.sphere(s.a, s.radius)
                 if s.kind == "sphere" or np.linalg.norm(s.b - s.a) < 1e-4
                 else OperatorShape.capsule(s.a, s.b, s.radius)
-                for s in base or ()
+                for s in base
             )
         hmd = ctx.service("hmd")
         latest = getattr(hmd, "latest_fresh", None)
