@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import time
 from collections.abc import AsyncIterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,6 +21,7 @@ import pytest
 import pytest_asyncio
 
 from clients.unity_stub import motion, planning
+from clients.unity_stub.client import StubError
 from clients.unity_stub.scenarios import DEFAULT_PATIENT_IN_W, SCENARIOS
 from protocol.messages import HmdPose
 from server import transforms as tf
@@ -149,3 +151,55 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
         finally:
             headset.running = False
             await stream
+
+
+async def test_a_headset_gone_silent_mid_motion_stops_it_and_refuses_the_next_confirm(
+    daemon: Daemon,
+) -> None:
+    d = daemon
+    target = scenarios.tms_targets(builtin=False, stride=4)[1].T_base_tcp
+    headset = rig.Headset()
+    async with rig.operator(d.port) as op:
+        await op.subscribe("execution")
+        stream = asyncio.ensure_future(headset.run(op))
+        try:
+            await until(lambda: not d.services["avatar"].state.stale, 10.0, "a fresh avatar")  # type: ignore[attr-defined]
+            preview = await planning.plan(op, pose=pose_msg(target))
+            q0 = sim_q(d)
+            await motion.confirm(op, preview)
+            await until(lambda: np.max(np.abs(sim_q(d) - q0)) > 0.01, 10.0, "the robot moving")
+            headset.running = False  # the headset stops streaming; the client stays connected
+            await stream
+            await rig.stopped_with(d, preview["plan_id"], "avatar_lost")
+            q_rest = await rig.at_rest(lambda: sim_q(d))
+            assert np.max(np.abs(q_rest - np.asarray(preview["goal"]))) > 0.01
+            # a new plan, previewed while the headset is silent, cannot be confirmed (planned
+            # once planning no longer plans around the lost operator's volume)
+            avatar = d.services["avatar"]
+            await until(
+                lambda: avatar.planning_shapes() == (), 5.0, "the operator out of the scene"
+            )  # type: ignore[attr-defined]
+            again = await planning.plan(op, pose=pose_msg(target))
+            with pytest.raises(StubError) as e:
+                await motion.confirm(op, again)
+            assert e.value.code == "refused" and "head/hand tracking" in e.value.message
+            await asyncio.sleep(0.3)
+            np.testing.assert_allclose(sim_q(d), q_rest, atol=1e-6)
+        finally:
+            headset.running = False
+            await stream
+
+
+async def test_without_the_avatar_service_placements_plan_and_run_as_before(
+    tmp_path: Path,
+) -> None:
+    overrides = {**STAND_IN, "services.avatar.enabled": False}
+    target = scenarios.tms_targets(builtin=False, stride=4)[0].T_base_tcp
+    async with rig.simulated_daemon(tmp_path, **overrides) as d, rig.operator(d.port) as op:
+        assert "avatar" not in d.services
+        await op.subscribe("execution")
+        preview = await planning.plan(op, pose=pose_msg(target))
+        assert preview["operator_shapes"] == 0  # no headset: no hand capsules either
+        await motion.confirm(op, preview)  # no headset streams: the plan does not watch it
+        final = await motion.follow(op, preview["plan_id"], timeout=60.0)
+        assert final["state"] == "done", final
