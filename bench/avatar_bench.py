@@ -21,6 +21,16 @@ it less (``--wall`` times by the wall clock; the wall-clock total is printed bes
 ``ratio`` = python-fcl median / our median for the 8 x 8 separation (how many times faster).
 The last stdout line is one JSON object.
 
+Two sections measure what the daemon runs per sample (same clock):
+
+- **service step**: the avatar service's ``compute`` on an ``hmd_pose`` message as the wire
+  delivers it (validated ``HmdPose``, packed hands decoded from base64, avatar, transform), the
+  work its thread does per headset sample;
+- **operator watch**: the execution service's check per avatar update during a placement: the
+  robot's link capsules at the measured joints by forward kinematics, then ``watch`` (separation
+  8 x 8 and the swept path of the remaining trajectory, 8 x 8M pairs) for a 4 s straight joint
+  move kept every 2 cm, at its start (the whole path) and halfway.
+
     python bench/avatar_bench.py [--quick] [--wall]
 """
 
@@ -145,6 +155,64 @@ def fcl_min(human: list[Any], robot: list[Any]) -> tuple[float, np.ndarray]:
     return float(d.min()), d
 
 
+def service_step(samples: list[tuple[np.ndarray, str, str]], now: Any, n: int) -> dict[str, float]:
+    """The avatar service's per-sample work on validated wire messages."""
+    from protocol.messages import HmdPose
+    from server.services.avatar import _Job, compute
+    from server.services.hmd import HmdSample
+
+    dims = BodyDimensions.for_height(1.75)
+    T_base_W = tf.translation(0.9, 0.0, -1.0) @ tf.rot_axis([1, 0, 0], math.pi / 2)
+    msgs = []
+    for T, left, right in samples[:n]:
+        p, q = tf.to_pos_quat(T)
+        msgs.append(
+            HmdPose.model_validate(
+                {
+                    "type": "hmd_pose",
+                    "stamp": 0.0,
+                    "head": {"position": p, "orientation": q, "frame": "W"},
+                    "left": {"packed": left},
+                    "right": {"packed": right},
+                }
+            )
+        )
+    out, prev = [], None
+    for i, m in enumerate(msgs):
+        job = _Job(HmdSample(m, i / RATE, i / RATE, "bench"), prev, 1.0 / RATE, T_base_W)
+        t0 = now()
+        done = compute(job, dims)
+        out.append((now() - t0) * 1e6)
+        prev = done.avatar
+    return stats(out)
+
+
+def watch_step(kin: Kinematics, human: CapsuleSet, now: Any, n: int) -> dict[str, Any]:
+    """The execution service's check per avatar update, on a 4 s straight joint move."""
+    from server.execution.operator_watch import RobotCapsules, SweptPath, watch
+    from server.planning.robot import LINK_CAPSULES
+
+    robot = RobotCapsules.of(
+        [(int(c.link.split("_")[1]), c.a, c.b, c.radius, c.link) for c in LINK_CAPSULES]
+    )
+    q0 = np.array([0.0, 0.5, 0.0, -1.2, 0.0, 0.9, 0.0])
+    q1 = np.array([0.6, 0.8, -0.2, -1.0, 0.3, 0.6, 0.4])
+    s = np.linspace(0.0, 1.0, 801)  # 5 ms samples
+    poses = np.array([kin.link_poses(q0 + k * (q1 - q0)) for k in s])
+    path = SweptPath.build(4.0 * s, poses, robot, 0.02)
+    out: dict[str, Any] = {"kept": len(path), "dense": len(s), "pad_mm": path.pad * 1000}
+    for name, t in (("watch at start", 0.0), ("watch halfway", 2.0)):
+        us = []
+        for i in range(n):
+            q = q0 + (i / n) * (q1 - q0)
+            t0 = now()
+            current = robot.place(kin.link_poses(q))
+            watch(human, current, path, t, 0.1)
+            us.append((now() - t0) * 1e6)
+        out[name] = stats(us)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer samples (< 30 s)")
@@ -218,6 +286,9 @@ def main() -> None:
     apart = D_swept > 1e-3
     worst_diff = max(worst_diff, float(np.abs(D_fcl_swept - D_swept)[apart].max()))
 
+    svc = service_step(samples, now, 60 if args.quick else 600)
+    wat = watch_step(kin, human, now, 50 if args.quick else 300)
+
     s_av, s_tr, s_sep, s_tot, s_fcl, s_wall = (
         stats(x) for x in (t_avatar, t_transform, t_sep, t_total, t_fcl, t_wall)
     )
@@ -238,6 +309,13 @@ def main() -> None:
         f"python-fcl {t_fcl_swept:.0f} us ({t_fcl_swept / t_swept:.1f}x)"
     )
     print(f"largest |ours - python-fcl| over separated pairs: {worst_diff:.2e} m")
+    print(
+        f"{'service step (hmd_pose -> avatar)':<34}{svc['median_us']:>12.1f}{svc['p99_us']:>12.1f}"
+    )
+    for name, st in wat.items():
+        if isinstance(st, dict):
+            print(f"{name:<34}{st['median_us']:>12.1f}{st['p99_us']:>12.1f}")
+    print(f"swept path: {wat['kept']} kept samples of {wat['dense']}, pad {wat['pad_mm']:.1f} mm")
     ratio = s_fcl["median_us"] / s_sep["median_us"]
     ok = s_tot["p99_us"] < BUDGET_P99_US and worst_diff < 1e-6
     print(f"budget: p99 total < {BUDGET_P99_US:.0f} us -> {'ok' if ok else 'NOT met'}")
@@ -261,6 +339,12 @@ def main() -> None:
         "max_abs_diff_vs_fcl_m": worst_diff,
         "budget": f"p99 total < {BUDGET_P99_US:.0f} us",
         "ratio": round(ratio, 2),
+        "service_step_median_us": round(svc["median_us"], 1),
+        "service_step_p99_us": round(svc["p99_us"], 1),
+        "watch_start_median_us": round(wat["watch at start"]["median_us"], 1),  # type: ignore[index]
+        "watch_start_p99_us": round(wat["watch at start"]["p99_us"], 1),  # type: ignore[index]
+        "watch_half_median_us": round(wat["watch halfway"]["median_us"], 1),  # type: ignore[index]
+        "watch_kept_samples": wat["kept"],
     }
     print(json.dumps(result))
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -40,6 +41,9 @@ STAND_IN = {
     "services.planning.scenario_meshes": "stand_in",
     "services.planning.warm_up": True,
     "services.navigation.enabled": False,
+    # on a loaded 2-core machine the simulated controller trails the commands by up to about
+    # 0.05 rad; these tests are about the operator watch, not about the tracking deviation
+    "services.execution.joint_deviation_tolerance": 0.1,
 }
 TRUE_DIMS = BodyDimensions.for_height(1.75, 0.0)  # the operator's body, no margin
 
@@ -109,21 +113,40 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
             q0 = sim_q(d)
             await motion.confirm(op, preview)
             await until(lambda: np.max(np.abs(sim_q(d) - q0)) > 0.01, 10.0, "the robot moving")
-            # the right hand reaches toward that point at 0.8 m/s, the true distance watched
-            closest = np.inf
+            # the right hand reaches toward that point at 0.8 m/s and goes on until it is there
+            # (the operator does not know the robot stopped); every 5 ms the sent pose and the
+            # simulated joints are recorded, the true distance computed afterwards (computing it
+            # here would hold the daemon's event loop, which runs in this process). Contact
+            # counts while the robot moves, up to when it is at rest: a hand pushed on into the
+            # resting robot afterwards is not the robot's doing
             reach = float(np.linalg.norm(p_W - rest))
             t_reach = time.monotonic()
+            record: list[tuple[float, dict[str, Any], np.ndarray]] = []
             ex = d.services["execution"]
             plan_id = preview["plan_id"]
-            while ex.plan_state(plan_id).value == "executing":  # type: ignore[attr-defined]
-                k = min(1.0, 0.8 * (time.monotonic() - t_reach) / reach)
-                headset.right = tuple(rest + k * (p_W - rest))  # type: ignore[assignment]
-                if headset.sent:
-                    ours = true_operator(headset.sent[-1], T_base_W_true)
-                    dist = minimum_separation(ours, robot_links(kin, sim_q(d))).distance
-                    closest = min(closest, dist)
-                await asyncio.sleep(0.005)
-                assert time.monotonic() - t_reach < 30.0, "the plan neither stopped nor ended"
+            t_stop = None
+            moving = True
+
+            async def hand_and_record() -> None:
+                while moving:
+                    k = min(1.0, 0.8 * (time.monotonic() - t_reach) / reach)
+                    headset.right = tuple(rest + k * (p_W - rest))  # type: ignore[assignment]
+                    if headset.sent:
+                        record.append((time.monotonic() - t_reach, headset.sent[-1], sim_q(d)))
+                    await asyncio.sleep(0.005)
+
+            recorder = asyncio.ensure_future(hand_and_record())
+            try:
+                while ex.plan_state(plan_id).value == "executing":  # type: ignore[attr-defined]
+                    await asyncio.sleep(0.005)
+                    assert time.monotonic() - t_reach < 30.0, "the plan neither stopped nor ended"
+                t_stop = time.monotonic() - t_reach
+                q_rest = await rig.at_rest(lambda: sim_q(d))
+                t_rest = time.monotonic() - t_reach - 0.2  # at_rest saw 10 still readings
+                await asyncio.sleep(max(0.0, reach / 0.8 - (time.monotonic() - t_reach)) + 0.1)
+            finally:
+                moving = False
+                await recorder
             state = ex.lifecycle.status(plan_id)  # type: ignore[attr-defined]
             assert state.state.value == "stopped", state
             assert state.code in ("swept_volume", "separation"), state
@@ -133,18 +156,34 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
             while m["plan_id"] != plan_id or m["state"] != "stopped":
                 m = await sub.next(timeout=5.0)
             assert m["code"] == state.code and "operator" in m["message"], m
-            # the robot brakes to rest; the true distance is watched until it is still
-            q_rest = await rig.at_rest(lambda: sim_q(d))
-            ours = true_operator(headset.sent[-1], T_base_W_true)
-            closest = min(closest, minimum_separation(ours, robot_links(kin, q_rest)).distance)
-            print(f"\nminimum true distance operator-robot: {closest * 1000:.1f} mm ({m['code']})")
+            dists = [
+                (t, minimum_separation(true_operator(msg, T_base_W_true), robot_links(kin, q)))
+                for t, msg, q in record
+            ]
+            moving_part = [x for x in dists if x[0] <= t_rest]
+            closest_t, closest_sep = min(moving_part, key=lambda x: x[1].distance)
+            closest = closest_sep.distance
+            at_stop = min((x for x in dists if x[0] <= t_stop), key=lambda x: abs(x[0] - t_stop))[
+                1
+            ].distance
+            if os.environ.get("AVATAR_TRACE"):
+                with open(os.environ["AVATAR_TRACE"], "w") as f:
+                    for t, sep in dists:
+                        f.write(f"{t:.3f} {sep.distance:.4f} {sep.first} {sep.second}\n")
+                    f.write(f"stop {t_stop:.3f} rest {t_rest:.3f} {state.code} {state.reason}\n")
+            print(
+                f"\nminimum true distance operator-robot while it moved: {closest * 1000:.1f} mm "
+                f"({closest_sep.first} - {closest_sep.second}, {closest_t - t_stop:+.2f} s from "
+                f"the stop, at rest {t_rest - t_stop:.2f} s after it); at the stop "
+                f"{at_stop * 1000:.1f} mm; {m['code']}: {m['message']}"
+            )
             assert closest > 0.0, f"contact: {closest * 1000:.1f} mm"
             assert np.max(np.abs(q_rest - np.asarray(preview["goal"]))) > 0.01  # not at goal
             # the hand withdraws: nothing moves without a new confirm
             headset.right = None
             await asyncio.sleep(0.5)
             np.testing.assert_allclose(sim_q(d), q_rest, atol=1e-6)
-            with contextlib.suppress(Exception):
+            with contextlib.suppress(StubError):
                 await motion.confirm(op, preview)  # the stopped plan cannot be confirmed again
             await asyncio.sleep(0.3)
             np.testing.assert_allclose(sim_q(d), q_rest, atol=1e-6)
@@ -161,6 +200,10 @@ async def test_a_headset_gone_silent_mid_motion_stops_it_and_refuses_the_next_co
     headset = rig.Headset()
     async with rig.operator(d.port) as op:
         await op.subscribe("execution")
+        # back to the simulated robot's start (a joint move: it does not watch the avatar)
+        back = await motion.move_to(op, joints=[0.0, 0.5, 0.0, -1.2, 0.0, 0.9, 0.0])
+        await motion.confirm(op, back)
+        assert (await motion.follow(op, back["plan_id"], timeout=60.0))["state"] == "done"
         stream = asyncio.ensure_future(headset.run(op))
         try:
             await until(lambda: not d.services["avatar"].state.stale, 10.0, "a fresh avatar")  # type: ignore[attr-defined]
@@ -202,4 +245,4 @@ async def test_without_the_avatar_service_placements_plan_and_run_as_before(
         assert preview["operator_shapes"] == 0  # no headset: no hand capsules either
         await motion.confirm(op, preview)  # no headset streams: the plan does not watch it
         final = await motion.follow(op, preview["plan_id"], timeout=60.0)
-        assert final["state"] == "done", final
+        assert final["state"] == "done", (final.get("code"), final.get("message"))

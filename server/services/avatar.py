@@ -79,8 +79,9 @@ class AvatarConfig(ServiceConfig):
         le=5.0,
         description="a sample older than this is replaced by the conservative volume",
     )
+    # S_p of ISO/TS 15066 for a hand reaching in at 0.8 m/s (docs/avatar.md): 0.34 m
     separation_m: float = Field(
-        default=0.10,
+        default=0.35,
         ge=0.0,
         le=2.0,
         description="robot links closer than this to the avatar stop a watching plan",

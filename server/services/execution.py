@@ -18,8 +18,10 @@ Human-aware execution (plans that watch the operator's avatar, e.g. placements):
 plan's swept path (its link capsules at samples every 2 cm of motion, ``operator_watch``) is built
 in a thread; on every update of the ``avatar`` service, while such a plan runs, the avatar's
 capsules in ``robot_base`` are checked against the links at the measured joints (the separation
-distance) and against the rest of the path (the swept volume). The result, with the avatar's
-stamp, is the supervisor's ``AvatarSnapshot``; a violation stops the robot like any other fault.
+distance) and against the rest of the path (the swept volume), in one watch thread (about 1 ms
+per check on the development machine: off the event loop), latest-only. The result, with the
+avatar's stamp, is the supervisor's ``AvatarSnapshot``; a violation stops the robot like any
+other fault, stepped at once when the check returns.
 
 Every preview, confirm, refusal, start, stop and fault is written to the store's audit log with the
 session and client; the ``execution`` topic reports each state change and progress at
@@ -33,6 +35,7 @@ import contextlib
 import math
 import time
 from collections.abc import Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
@@ -156,6 +159,9 @@ class ExecutionService(Service):
         self._robot: RobotCapsules | None = None
         self._paths: dict[str, SweptPath] = {}  # the confirmed (or confirming) plan's path
         self._watch: tuple[str, WatchResult | None, bool] | None = None  # plan, result, located
+        self._watch_thread: ThreadPoolExecutor | None = None  # checks run here, off the loop
+        self._watch_busy = False
+        self._watch_pending = False
         self.watch_checks = 0
         self.watch_us: list[float] = []  # the last 256 check times (thread CPU), microseconds
 
@@ -195,6 +201,7 @@ class ExecutionService(Service):
             ctx.events.subscribe(MarkerLost, self._on_urgent),
         ]
         if self._avatar is not None:
+            self._watch_thread = ThreadPoolExecutor(1, thread_name_prefix="operator-watch")
             self._unsubscribe.append(self._avatar.add_listener(self._on_avatar))
         self._task = asyncio.create_task(self._loop(), name="execution")
 
@@ -211,6 +218,9 @@ class ExecutionService(Service):
                 await self._task
         if self._writes:
             await asyncio.wait(list(self._writes), timeout=2.0)
+        if self._watch_thread is not None:
+            self._watch_thread.shutdown(wait=False, cancel_futures=True)
+            self._watch_thread = None
 
     def status(self) -> ServiceStatus:
         if self._iiwa is None:
@@ -290,66 +300,111 @@ class ExecutionService(Service):
     def _separation(self) -> float:
         return 0.0 if self._avatar is None else self._avatar.config.separation_m
 
-    def _robot_capsules(self) -> tuple[Kinematics, RobotCapsules]:
-        if self._kin is None or self._robot is None:
-            from server.planning.robot import LINK_CAPSULES, Kinematics
+    def _robot_capsules(self) -> RobotCapsules:
+        if self._robot is None:
+            from server.planning.robot import LINK_CAPSULES
 
-            self._kin = Kinematics()
             self._robot = RobotCapsules.of(
                 [(int(c.link.split("_")[1]), c.a, c.b, c.radius, c.link) for c in LINK_CAPSULES]
             )
-        return self._kin, self._robot
+        return self._robot
+
+    def _thread_kinematics(self) -> Kinematics:
+        """The watch thread's own forward kinematics (one ``pin.Data`` per thread)."""
+        if self._kin is None:
+            from server.planning.robot import Kinematics
+
+            self._kin = Kinematics()
+        return self._kin
 
     def build_path(self, plan: Plan, step: float = 0.02) -> SweptPath:
-        """The plan's swept path (forward kinematics per trajectory sample): run in a thread."""
-        from server.planning.robot import Kinematics
-
-        _, robot = self._robot_capsules()
-        kin = Kinematics()  # its own pin.Data: this runs beside the event loop's
+        """The plan's swept path (forward kinematics per trajectory sample). Watch thread."""
+        kin = self._thread_kinematics()
         traj = plan.trajectory
         poses = np.array([kin.link_poses(q) for q in traj.positions])
-        return SweptPath.build(traj.times, poses, robot, step)
+        return SweptPath.build(traj.times, poses, self._robot_capsules(), step)
 
-    def _check_operator(self, plan_id: str, t: float) -> None:
-        """Watch ``plan_id`` at ``t`` s along it against the avatar now; keep the result."""
-        assert self._avatar is not None
-        path = self._paths.get(plan_id)
-        state = self._avatar.state
-        st = self._iiwa.latest() if self._iiwa is not None else None
-        if path is None or st is None:
-            self._watch = (plan_id, None, True)
-            return
-        if not state.shapes_base:
-            # None: no W <- robot_base to place the avatar (fails closed); empty: no headset
-            # sample yet (the supervisor already calls the avatar lost)
-            self._watch = (plan_id, None, state.shapes_base is not None)
-            return
+    def _check_job(
+        self,
+        plan_id: str,
+        path: SweptPath,
+        shapes: tuple[Any, ...] | None,
+        q: np.ndarray,
+        t: float,
+    ) -> tuple[str, WatchResult | None, bool, float]:
+        """The watch of ``plan_id`` at ``t`` s along it (watch thread): (plan, result, located,
+        CPU seconds). No shapes: None means no W <- robot_base (fails closed), empty no headset
+        sample yet (the supervisor already calls the avatar lost)."""
+        if not shapes:
+            return plan_id, None, shapes is not None, 0.0
         from server.avatar import CapsuleSet
 
         t0 = time.thread_time()
-        kin, robot = self._robot_capsules()
-        now = robot.place(kin.link_poses(np.asarray(st.snapshot.q, dtype=np.float64)))
-        result = watch(CapsuleSet.from_shapes(state.shapes_base), now, path, t, self._separation())
-        self.watch_checks += 1
-        self.watch_us.append((time.thread_time() - t0) * 1e6)
-        del self.watch_us[:-256]
-        self._watch = (plan_id, result, True)
+        now = self._robot_capsules().place(self._thread_kinematics().link_poses(q))
+        result = watch(CapsuleSet.from_shapes(shapes), now, path, t, self._separation())
+        return plan_id, result, True, time.thread_time() - t0
+
+    def _check_args(
+        self, plan_id: str, t: float
+    ) -> tuple[str, SweptPath, tuple[Any, ...] | None, np.ndarray, float] | None:
+        """What a check of ``plan_id`` needs, read now on the loop (None: nothing to check)."""
+        path = self._paths.get(plan_id)
+        st = self._iiwa.latest() if self._iiwa is not None else None
+        if path is None or st is None or self._avatar is None:
+            return None
+        shapes = self._avatar.state.shapes_base
+        return plan_id, path, shapes, np.asarray(st.snapshot.q, dtype=np.float64).copy(), t
+
+    def _apply_check(self, out: tuple[str, WatchResult | None, bool, float]) -> None:
+        plan_id, result, located, cpu = out
+        self._watch = (plan_id, result, located)
+        if result is not None:
+            self.watch_checks += 1
+            self.watch_us.append(cpu * 1e6)
+            del self.watch_us[:-256]
 
     def _on_avatar(self, state: AvatarState) -> None:
-        plan_id = self._executing
-        if plan_id is None or plan_id not in self._paths:
+        """A new avatar during a watching plan: check it in the watch thread (latest-only)."""
+        if self._executing is None or self._executing not in self._paths:
             return
-        ctx = self._ctx
+        if self._watch_busy:
+            self._watch_pending = True
+            return
+        self._submit_check()
+
+    def _submit_check(self) -> None:
+        ctx, plan_id = self._ctx, self._executing
         assert ctx is not None
+        self._watch_pending = False
+        if plan_id is None or self._watch_thread is None:
+            return
+        p = self.lifecycle.progress(plan_id, ctx.clock())
+        # the robot may trail its planned pace: keep a tenth of a second behind in the path
+        t = max(0.0, self.lifecycle.plan(plan_id).trajectory.duration - p.time_left - 0.1)
+        args = self._check_args(plan_id, t)
+        if args is None:
+            return
+        self._watch_busy = True
+        fut = asyncio.get_running_loop().run_in_executor(self._watch_thread, self._check_job, *args)
+        fut.add_done_callback(self._on_check_done)
+
+    def _on_check_done(self, fut: asyncio.Future[Any]) -> None:
+        self._watch_busy = False
+        ctx = self._ctx
+        if ctx is None or fut.cancelled():
+            return
         try:
-            p = self.lifecycle.progress(plan_id, ctx.clock())
-            # the robot may trail its planned pace: keep a tenth of a second behind in the path
-            t = max(0.0, self.lifecycle.plan(plan_id).trajectory.duration - p.time_left - 0.1)
-            self._check_operator(plan_id, t)
-        except Exception:
+            out = fut.result()
+        except Exception:  # fail closed: the plan cannot be watched, so it stops
             ctx.log.exception("execution: the operator watch failed; braking")
-            self._watch = (plan_id, None, False)
+            if self._executing is not None:
+                self._watch = (self._executing, None, False)
+        else:
+            if out[0] == self._executing:
+                self._apply_check(out)
         self._step()
+        if self._watch_pending:
+            self._submit_check()
 
     # -- the supervisor loop -------------------------------------------------------------------
     async def _loop(self) -> None:
@@ -523,7 +578,6 @@ class ExecutionService(Service):
         assert ctx is not None
         msg = req.msg
         check = self._revalidate.get(msg.plan_id)
-        await self._prepare_watch(msg.plan_id)
         scene_fault = None
         if check is not None and self.lifecycle.latest == msg.plan_id:
             try:
@@ -531,6 +585,7 @@ class ExecutionService(Service):
             except Exception as e:  # a check that cannot run refuses: fail closed
                 ctx.log.exception("execution: re-validation of %s failed", msg.plan_id)
                 scene_fault = Reason("revalidation_failed", f"{type(e).__name__}: {e}")
+        await self._prepare_watch(msg.plan_id)  # the operator now, just before the decision
         now = ctx.clock()
         inputs = replace(self.inputs(now), avatar=self._avatar_snapshot(msg.plan_id))
         result = self.lifecycle.confirm(
@@ -574,12 +629,16 @@ class ExecutionService(Service):
             return
         if not plan.watch_avatar:
             return
+        loop = asyncio.get_running_loop()
         if plan_id not in self._paths:
-            self._robot_capsules()  # load the model once, before the thread needs it
-            path = await asyncio.to_thread(self.build_path, plan)
+            path = await loop.run_in_executor(self._watch_thread, self.build_path, plan)
             keep = {k: v for k, v in self._paths.items() if k == self._executing}
             self._paths = {**keep, plan_id: path}
-        self._check_operator(plan_id, 0.0)
+        args = self._check_args(plan_id, 0.0)
+        if args is None:
+            self._watch = (plan_id, None, True)
+            return
+        self._apply_check(await loop.run_in_executor(self._watch_thread, self._check_job, *args))
 
     def _on_stop(self, req: Request[StopMotion]) -> StopAck:
         plan = self._executing
