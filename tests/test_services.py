@@ -250,4 +250,5 @@ def test_service_sections_are_validated_like_device_sections() -> None:
         load_config(None, {"services.hmd.stale_after_s": "0.5"})
     off = Daemon(load_config(None, {**DEVICES_OFF, "services.hmd.enabled": False}))
     names = [s.name for s in off._service_list]
-    assert names == ["execution", "navigation", "calibration", "planning"]  # slicer: opt-in
+    # the avatar service starts without the hmd one and reports itself unavailable
+    assert names == ["avatar", "execution", "navigation", "calibration", "planning"]
