@@ -276,6 +276,7 @@ async def test_a_hand_moved_into_the_path_after_the_preview_refuses_the_confirm(
             ("scene: the motion now collides", "inputs_unhealthy: the operator's")
         ), e.value.message
         assert "operator" in e.value.message
+        by_scene = e.value.message.startswith("scene:")
         sub = op.subscription("execution")
         assert sub is not None
         m = await sub.next(timeout=5.0)
@@ -304,7 +305,10 @@ async def test_a_hand_moved_into_the_path_after_the_preview_refuses_the_confirm(
     await until(lambda: avatar.state.stale, 5.0, "the avatar to turn stale")  # type: ignore[attr-defined]
     assert [s.name for s in avatar.planning_shapes()] == ["conservative"]  # type: ignore[attr-defined]
     await until(lambda: avatar.planning_shapes() == (), 5.0, "the operator out of the scene")  # type: ignore[attr-defined]
-    assert (stats.revalidations, stats.revalidation_refusals) == (before[0] + 1, before[1] + 1)
+    # the planning scene's re-check ran; the reply names the scene when only it refused (the
+    # lifecycle reports the operator watch's unhealthy inputs first when both refuse)
+    assert stats.revalidations == before[0] + 1
+    assert stats.revalidation_refusals - before[1] in ((1,) if by_scene else (0, 1))
 
 
 async def rams_stub(port: int, *args: str) -> tuple[int, str]:
