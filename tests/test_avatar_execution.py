@@ -142,7 +142,6 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
                     assert time.monotonic() - t_reach < 30.0, "the plan neither stopped nor ended"
                 t_stop = time.monotonic() - t_reach
                 q_rest = await rig.at_rest(lambda: sim_q(d))
-                t_rest = time.monotonic() - t_reach - 0.2  # at_rest saw 10 still readings
                 await asyncio.sleep(max(0.0, reach / 0.8 - (time.monotonic() - t_reach)) + 0.1)
             finally:
                 moving = False
@@ -160,6 +159,10 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
                 (t, minimum_separation(true_operator(msg, T_base_W_true), robot_links(kin, q)))
                 for t, msg, q in record
             ]
+            # when the robot came to rest, from the records: the last change of the joints
+            qs = np.array([q for _, _, q in record])
+            changed = np.nonzero(np.max(np.abs(np.diff(qs, axis=0)), axis=1) > 1e-7)[0]
+            t_rest = record[int(changed[-1]) + 1][0] if changed.size else t_stop
             moving_part = [x for x in dists if x[0] <= t_rest]
             closest_t, closest_sep = min(moving_part, key=lambda x: x[1].distance)
             closest = closest_sep.distance
