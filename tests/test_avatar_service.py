@@ -27,6 +27,7 @@ from server.frames import FrameError
 from server.services.avatar import AvatarConfig, _hand
 from server.wire import matrix_of
 from tests import robot_rig as rig
+from tests.test_planning_service_scene import scene_decoder
 
 pytestmark = [pytest.mark.timeout(90)]
 
@@ -112,7 +113,9 @@ def test_the_config_defaults_are_the_issues() -> None:
 async def test_the_avatar_topic_carries_the_shapes_then_the_conservative_volume(
     tmp_path: Path,
 ) -> None:
-    async with rig.simulated_daemon(tmp_path) as d, rig.operator(d.port) as op:
+    fox = {"services.foxglove.enabled": True, "services.foxglove.port": 0}
+    fox["services.foxglove.anatomy"] = "none"
+    async with rig.simulated_daemon(tmp_path, **fox) as d, rig.operator(d.port) as op:
         sub = await op.subscribe("avatar")
         # before any headset sample: stale, no shapes
         m = await next_avatar(sub, want_stale=True)
@@ -146,6 +149,14 @@ async def test_the_avatar_topic_carries_the_shapes_then_the_conservative_volume(
         await hold
         m = AvatarMessage.model_validate(wire_msg)
         svc = d.services["avatar"]
+        # the Foxglove view draws the same shapes in W (a capsule: a cylinder and two spheres)
+        view: Any = d.services["foxglove"]
+        view.follow_pipelines()
+        drawn = scene_decoder().FromString(view._entities["avatar"]).entities[0]
+        state = svc.state  # type: ignore[attr-defined]
+        assert drawn.frame_id == "W" and len(drawn.spheres) == 2 * len(state.shapes)
+        radii = sorted(round(s.size.x / 2, 9) for s in drawn.spheres)
+        assert radii == sorted(round(s.radius, 9) for s in state.shapes for _ in (0, 1))
         msg = HmdPose.model_validate(last)
         core = avatar_from_hmd(
             matrix_of(msg.head),

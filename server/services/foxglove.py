@@ -679,7 +679,8 @@ class FoxgloveService(Service):
     def follow_pipelines(self) -> None:
         """Draw what the pipelines hold now, each entity only when its state changed: the
         instrument target (``MRI <- instrument_target``), the clicker's probe ray (navigation),
-        the latest placement preview's TCP path (planning)."""
+        the latest placement preview's TCP path (planning), the operator's shapes in ``W``
+        (avatar: the body, or the conservative volume when the headset is stale)."""
         ctx = self._ctx
         assert ctx is not None
         e = ctx.frames.edge("MRI", "instrument_target")
@@ -704,6 +705,13 @@ class FoxgloveService(Service):
         if pv is not None:
             pts = np.array([s.tcp.p for s in pv.samples], dtype=np.float64)
             self._follow("trajectory", pv.plan_id, lambda: self.show_trajectory(pts))
+        avatar: Any = ctx.service("avatar")
+        st = getattr(avatar, "state", None) if avatar is not None else None
+        caps = [(s.a, s.b, s.radius) for s in st.shapes] if st is not None else []
+        if st is not None and caps:
+            self._follow("avatar", st.seq, lambda: self.show_capsules(caps, frame="W"))
+        else:
+            self._follow("avatar", None, lambda: None)
 
     def _follow(self, entity: str, state: Hashable | None, draw: Callable[[], None]) -> None:
         """Draw ``entity`` when its ``state`` (a comparable key) changed; clear it on None."""
