@@ -49,6 +49,7 @@ from protocol.planning import (
     TrajectoryPreview,
 )
 from protocol.topics import (
+    AvatarMessage,
     CalibrationMessage,
     ClickerMessage,
     ExecutionMessage,
@@ -321,6 +322,7 @@ ServerMessage = Annotated[
     | InstrumentPreviewMessage
     | PlanningMessage
     | CalibrationMessage
+    | AvatarMessage
     | WorkflowMessage,
     Field(discriminator="type"),
 ]

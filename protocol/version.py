@@ -23,6 +23,7 @@ FAMILIES: dict[int, str] = {
     "on the bulk lane, sim_clicker)",
     8: "planning (plan_request, trajectory_preview, edit_waypoint, cancel_plan, planning topic)",
     9: "calibration (calibration_start/sample/finish/cancel, hmd_marker, calibration topic)",
+    10: "avatar (the operator's collision shapes on the avatar topic)",
     11: "workflow (workflow_start/advance/back/abort, get_workflow, workflow_state, workflow "
     "topic, error code wrong_step)",
 }

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from server.services.avatar import AvatarService
 from server.services.base import Service
 from server.services.calibration import CalibrationService
 from server.services.execution import ExecutionService
@@ -17,6 +18,7 @@ from server.services.workflow import WorkflowService
 
 SERVICES: tuple[type[Service], ...] = (
     HmdService,
+    AvatarService,
     ExecutionService,
     NavigationService,
     CalibrationService,

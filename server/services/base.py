@@ -13,10 +13,12 @@ keys refused); ``enabled = false`` leaves it out.
 from __future__ import annotations
 
 import abc
+import asyncio
+import contextlib
 import logging
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -96,3 +98,59 @@ class Service(abc.ABC):
     @abc.abstractmethod
     def status(self) -> ServiceStatus:
         """Current health. Cheap: called about once a second."""
+
+
+T = TypeVar("T")
+
+
+AnatomyChoice = Literal["auto", "head", "femur", "none"]
+"""The anatomy a viewer bridge sends: ``auto`` is the navigation service's (a user's mesh
+included; the head without navigation), else a built-in mesh, or none."""
+
+
+def anatomy_for(ctx: ServiceContext, choice: AnatomyChoice) -> Any:
+    """What ``choice`` means now: a built-in mesh's name, navigation's loaded ``Mesh``, or None
+    (``none``, or navigation still loading its anatomy: ask again later)."""
+    if choice != "auto":
+        return None if choice == "none" else choice
+    nav: Any = ctx.service("navigation")
+    if nav is None:
+        return "head"
+    return getattr(nav, "anatomy", None)
+
+
+class PoolOnce(Generic[T]):
+    """A value computed in the worker pool on first demand (e.g. a mesh packed for a viewer)
+    and shared by every awaiter, again only when its ``key`` changes; ``None`` when the job
+    failed (logged, as ``what``). ``cancel`` at the service's stop."""
+
+    def __init__(self, what: str, timeout: float = 60.0) -> None:
+        self.what = what
+        self.timeout = timeout
+        self._key: object = None
+        self._task: asyncio.Task[T | None] | None = None
+
+    async def get(
+        self, ctx: ServiceContext, key: object, fn: Callable[..., T], *args: Any
+    ) -> T | None:
+        if self._task is None or key != self._key:
+            self._key = key
+            self._task = asyncio.create_task(self._run(ctx, fn, args), name=self.what)
+        return await asyncio.shield(self._task)
+
+    async def _run(
+        self, ctx: ServiceContext, fn: Callable[..., T], args: tuple[Any, ...]
+    ) -> T | None:
+        try:
+            pool = await ctx.start_pool() if ctx.start_pool is not None else ctx.pool
+            return await pool.run(fn, *args, timeout=self.timeout)
+        except Exception:
+            ctx.log.exception("could not prepare %s; sending none", self.what)
+            return None
+
+    async def cancel(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task

@@ -44,7 +44,7 @@ import json
 import math
 import time
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +76,7 @@ from foxglove.messages import (
 )
 from foxglove.websocket import ChannelView, Client, ServerListener
 from numpy.typing import ArrayLike, NDArray
-from pydantic import Field, field_validator
+from pydantic import Field
 from scipy.spatial.transform import Rotation
 
 from server import transforms as tf
@@ -91,7 +91,15 @@ from server.events import (
     MarkerLost,
 )
 from server.frames import Edge
-from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
+from server.services.base import (
+    AnatomyChoice,
+    PoolOnce,
+    Service,
+    ServiceConfig,
+    ServiceContext,
+    ServiceStatus,
+    anatomy_for,
+)
 
 URDF_FILE = (
     Path(__file__).resolve().parents[2] / "devices" / "iiwa" / "description" / "lbr_iiwa7_r800.urdf"
@@ -122,14 +130,9 @@ class FoxgloveConfig(ServiceConfig):
     host: str = Field(default="127.0.0.1", description="interface to listen on")
     port: int = Field(default=8765, ge=0, le=65535, description="0: any free port")
     rate_hz: float = Field(default=30.0, gt=0.0, le=200.0, description="/tf and /joint_states")
-    anatomy: str = Field(default="head", description="mesh sent on /scene: head, femur, or none")
-
-    @field_validator("anatomy")
-    @classmethod
-    def _anatomy(cls, v: str) -> str:
-        if v not in ("head", "femur", "none"):
-            raise ValueError(f"anatomy must be head, femur or none, not {v!r}")
-        return v
+    anatomy: AnatomyChoice = Field(
+        default="auto", description="mesh sent (/scene): auto (navigation's), head, femur, none"
+    )
 
 
 # -- message construction (no I/O) ---------------------------------------------------------------
@@ -384,12 +387,12 @@ def target_entity(T_frame_target: ArrayLike, frame: str, unix_s: float) -> Scene
     )
 
 
-def anatomy_scene(name: str, unix_s: float) -> bytes:
-    """Worker job: a built-in anatomy mesh as one encoded ``SceneUpdate`` (entity ``anatomy``,
-    frame ``MRI``, metres, one indexed ``TriangleListPrimitive``)."""
+def anatomy_scene(anatomy: Any, unix_s: float) -> bytes:
+    """Worker job: an anatomy mesh (a built-in's name, or a loaded ``Mesh``) as one encoded
+    ``SceneUpdate`` (entity ``anatomy``, frame ``MRI``, metres, one ``TriangleListPrimitive``)."""
     from server.navigation.loaders import load_builtin
 
-    mesh = load_builtin(name)
+    mesh = load_builtin(anatomy) if isinstance(anatomy, str) else anatomy
     points = [Point3(x=x, y=y, z=z) for x, y, z in mesh.vertices.tolist()]
     prim = TriangleListPrimitive(
         pose=_pose(np.eye(4)),
@@ -439,12 +442,13 @@ class FoxgloveService(Service):
         self._urdf = b""
         self._subs: set[tuple[int, str]] = set()
         self._entities: dict[str, bytes] = {}  # hook entities, re-sent to new /scene subscribers
-        self._mesh_task: asyncio.Task[bytes | None] | None = None
+        self._mesh: PoolOnce[bytes] = PoolOnce("the Foxglove anatomy mesh")
         self._scene_tasks: set[asyncio.Task[None]] = set()
         self._tasks: list[asyncio.Task[None]] = []
         self._unsubscribe: Callable[[], None] | None = None
         self._health: dict[str, tuple[str, bool]] = {}
         self._last_joint_stamp = -math.inf
+        self._followed: dict[str, Hashable | None] = {}  # entity -> the pipeline state last drawn
         self._quat = QuatCache()
         self._unix_offset = 0.0
         self.port = 0
@@ -495,7 +499,7 @@ class FoxgloveService(Service):
         if self._unsubscribe is not None:
             self._unsubscribe()
             self._unsubscribe = None
-        tasks = [*self._tasks, *self._scene_tasks, *([self._mesh_task] if self._mesh_task else [])]
+        tasks = [*self._tasks, *self._scene_tasks]
         for t in tasks:
             t.cancel()
         for t in tasks:
@@ -503,7 +507,7 @@ class FoxgloveService(Service):
                 await t
         self._tasks = []
         self._scene_tasks.clear()
-        self._mesh_task = None
+        await self._mesh.cancel()
         if self._server is not None:
             server, self._server = self._server, None
             await asyncio.to_thread(server.stop)
@@ -584,6 +588,8 @@ class FoxgloveService(Service):
                     joint_states(snap.q, snap.torque, self._unix(st.stamp)), log_time=log_time
                 )
                 self.counters["joint_states"] += 1
+        if self._scene is not None and self._scene.has_sinks():
+            self.follow_pipelines()
         self.counters["ticks"] += 1
         self.tick_last_s = time.perf_counter() - t0
         self.tick_max_s = max(self.tick_max_s, self.tick_last_s)
@@ -662,22 +668,61 @@ class FoxgloveService(Service):
             self.counters["scene"] += 1
 
     async def _anatomy(self) -> bytes | None:
-        if self.config.anatomy == "none":
-            return None
-        if self._mesh_task is None:
-            self._mesh_task = asyncio.create_task(self._pack_mesh())
-        return await asyncio.shield(self._mesh_task)
-
-    async def _pack_mesh(self) -> bytes | None:
         ctx = self._ctx
         assert ctx is not None
-        try:
-            pool = await ctx.start_pool() if ctx.start_pool is not None else ctx.pool
-            unix_s = self._unix(ctx.clock())
-            return await pool.run(anatomy_scene, self.config.anatomy, unix_s, timeout=60.0)
-        except Exception:
-            ctx.log.exception("foxglove: could not prepare the anatomy mesh; sending none")
+        anatomy = anatomy_for(ctx, self.config.anatomy)
+        if anatomy is None:
             return None
+        key = anatomy if isinstance(anatomy, str) else id(anatomy)
+        return await self._mesh.get(ctx, key, anatomy_scene, anatomy, self._unix(ctx.clock()))
+
+    def follow_pipelines(self) -> None:
+        """Draw what the pipelines hold now, each entity only when its state changed: the
+        instrument target (``MRI <- instrument_target``), the clicker's probe ray (navigation),
+        the latest placement preview's TCP path (planning), the operator's shapes in ``W``
+        (avatar: the body, or the conservative volume when the headset is stale)."""
+        ctx = self._ctx
+        assert ctx is not None
+        e = ctx.frames.edge("MRI", "instrument_target")
+        if e is None:
+            self._follow("target", None, lambda: None)
+        else:
+            T = np.asarray(e.T)
+            self._follow("target", T.tobytes(), lambda: self.show_target(T, "MRI"))
+        nav: Any = ctx.service("navigation")
+        ray = nav.probe_ray() if nav is not None and hasattr(nav, "probe_ray") else None
+        if ray is not None:
+            origin, direction, length = ray
+            self._follow(
+                "clicker_ray",
+                (tuple(np.round(origin, 4)), tuple(np.round(direction, 3))),
+                lambda: self.show_clicker_ray(origin, direction, length, "MRI"),
+            )
+        else:
+            self._follow("clicker_ray", None, lambda: None)
+        plan: Any = ctx.service("planning")
+        pv = getattr(plan, "latest_preview", None) if plan is not None else None
+        if pv is not None:
+            pts = np.array([s.tcp.p for s in pv.samples], dtype=np.float64)
+            self._follow("trajectory", pv.plan_id, lambda: self.show_trajectory(pts))
+        avatar: Any = ctx.service("avatar")
+        st = getattr(avatar, "state", None) if avatar is not None else None
+        caps = [(s.a, s.b, s.radius) for s in st.shapes] if st is not None else []
+        if st is not None and caps:
+            self._follow("avatar", st.seq, lambda: self.show_capsules(caps, frame="W"))
+        else:
+            self._follow("avatar", None, lambda: None)
+
+    def _follow(self, entity: str, state: Hashable | None, draw: Callable[[], None]) -> None:
+        """Draw ``entity`` when its ``state`` (a comparable key) changed; clear it on None."""
+        if entity in self._followed and self._followed[entity] == state:
+            return
+        self._followed[entity] = state
+        if state is None:
+            if entity in self._entities:
+                self.clear(entity)
+        else:
+            draw()
 
     def _show(self, entity_id: str, entity: SceneEntity) -> None:
         assert self._scene is not None

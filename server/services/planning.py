@@ -28,11 +28,18 @@ proximal joint, ``palm_radius_m``) and one capsule per finger (proximal joint to
 radius plus ``hand_padding_m``). Each pair with the robot is padded by ``margins.operator``.
 Without a fresh sample, or without ``robot_base <- W``, the plan has no operator shapes (the
 preview says how many it used).
+
+When the ``avatar`` service runs, the operator's shapes are its latest ones instead (head sphere,
+torso, arm and hand capsules, margin included, in ``robot_base``; or its conservative volume for
+two seconds after the headset's data went stale), and placement plans watch the avatar during
+execution (``watch_avatar``: the execution service stops them when the operator comes too close
+or enters the rest of the path). The hand capsules above are the fallback when it is off.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import functools
 import itertools
@@ -574,9 +581,12 @@ class PlanningService(Service):
         self._scene_ids = itertools.count(1)
         self._job: _Job | None = None
         self._owned: OrderedDict[str, _Owned] = OrderedDict()
+        self._retired: list[_Scene] = []  # replaced scenes whose files may still be needed
+        self._using: collections.Counter[str] = collections.Counter()  # scene file -> jobs
         self._warm: asyncio.Task[None] | None = None
         self.counters = _Counters()
         self.last_error = ""
+        self.latest_preview: TrajectoryPreview | None = None  # the newest sent (for display)
 
     def __repr__(self) -> str:
         job = "" if self._job is None else f" job={self._job.request}#{self._job.request_id}"
@@ -635,7 +645,7 @@ class PlanningService(Service):
             except ProtocolError as e:  # e.g. no registration yet: import the stack only
                 ctx.log.info("planning: no scene to warm up yet (%s)", e.message)
             await asyncio.gather(
-                *(pool.run(warm_job, ref, 0.3, timeout=120.0) for _ in range(pool.size))
+                *(self._pool_run(pool, warm_job, ref, 0.3, timeout=120.0) for _ in range(pool.size))
             )
         except Exception:
             ctx.log.exception("planning: warm-up failed; workers build the scene on first use")
@@ -710,9 +720,25 @@ class PlanningService(Service):
                 f"the patient's anatomy cannot be placed (no registration chain): {e}",
             ) from None
 
+    def _avatar(self) -> Any:
+        assert self._ctx is not None
+        avatar = self._ctx.service("avatar")
+        return avatar if callable(getattr(avatar, "planning_shapes", None)) else None
+
     def _operator(self) -> tuple[OperatorShape, ...]:
         ctx = self._ctx
         assert ctx is not None
+        avatar = self._avatar()
+        if avatar is not None:
+            from server.planning.scene_spec import OperatorShape
+
+            base = avatar.planning_shapes()
+            return tuple(
+                OperatorShape.sphere(s.a, s.radius)
+                if s.kind == "sphere" or np.linalg.norm(s.b - s.a) < 1e-4
+                else OperatorShape.capsule(s.a, s.b, s.radius)
+                for s in base
+            )
         hmd = ctx.service("hmd")
         latest = getattr(hmd, "latest_fresh", None)
         sample = latest() if callable(latest) else None
@@ -764,10 +790,32 @@ class PlanningService(Service):
             old = self._scene
             self._scene = _Scene(SceneFile(key, path), proc, T, source, anatomy_id)
             self.counters.scenes += 1
-            if old is not None and not any(o.scene is old for o in self._owned.values()):
-                with contextlib.suppress(OSError):
-                    os.unlink(old.ref.path)
+            if old is not None:
+                self._retired.append(old)
+                self._reap_scenes()
             return self._scene
+
+    async def _pool_run(self, pool: Any, fn: Any, *args: Any, timeout: float) -> Any:
+        """``pool.run``, holding the scene files among ``args`` until the job is over (a worker
+        that has not cached a scene reads its file: it must not be deleted under the job)."""
+        refs = [a.path for a in args if isinstance(a, SceneFile)]
+        self._using.update(refs)
+        try:
+            return await pool.run(fn, *args, timeout=timeout)
+        finally:
+            self._using.subtract(refs)
+            self._reap_scenes()
+
+    def _reap_scenes(self) -> None:
+        """Delete the files of replaced scenes no running job and no kept preview needs."""
+        kept = []
+        for s in self._retired:
+            if self._using[s.ref.path] > 0 or any(o.scene is s for o in self._owned.values()):
+                kept.append(s)
+                continue
+            with contextlib.suppress(OSError):
+                os.unlink(s.ref.path)
+        self._retired = kept
 
     def _write_spec(
         self,
@@ -882,7 +930,9 @@ class PlanningService(Service):
         assert ctx is not None and self._flags is not None
         pool = await self._pool()
         try:
-            result: PlanResult = await pool.run(fn, *args, timeout=self.config.job_timeout_s)
+            result: PlanResult = await self._pool_run(
+                pool, fn, *args, timeout=self.config.job_timeout_s
+            )
             if self._flags is not None and self._flags.is_set(job.cancel):
                 raise PlanningCancelled("cancelled after it finished")
         except PlanningCancelled:
@@ -918,7 +968,13 @@ class PlanningService(Service):
         assert ctx is not None
         execution = self._execution()
         traj = result.plan.trajectory
-        plan = make_plan("placement", traj, traj.positions[0], label=owned.procedure)
+        plan = make_plan(
+            "placement",
+            traj,
+            traj.positions[0],
+            label=owned.procedure,
+            watch_avatar=self._avatar() is not None,
+        )
         execution.submit(
             plan,
             req.session.session_id,
@@ -929,9 +985,10 @@ class PlanningService(Service):
         self._owned.move_to_end(plan.plan_id)
         while len(self._owned) > 16:
             self._owned.popitem(last=False)
+        self._reap_scenes()
         self.counters.previews += 1
         self._publish(job, "previewed", plan_id=plan.plan_id)
-        return result.preview.model_copy(
+        self.latest_preview = result.preview.model_copy(
             update={
                 "plan_id": plan.plan_id,
                 "lease_generation": ctx.lease.generation,
@@ -939,6 +996,7 @@ class PlanningService(Service):
                 "supersedes": old,
             }
         )
+        return self.latest_preview
 
     # -- requests ------------------------------------------------------------------------------
     async def _on_plan_request(self, req: Request[PlanRequest]) -> TrajectoryPreview:
@@ -1058,8 +1116,8 @@ class PlanningService(Service):
             )
         operator = self._operator()
         pool = await self._pool()
-        hit = await pool.run(
-            revalidate_job, scene.ref, owned.plan, operator, timeout=self.config.job_timeout_s
+        hit = await self._pool_run(
+            pool, revalidate_job, scene.ref, owned.plan, operator, timeout=self.config.job_timeout_s
         )
         if hit is None:
             return None
