@@ -22,12 +22,16 @@ result. Needs a simulated daemon (the ``sim`` topic) and the control lease.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from clients.unity_stub import calibrate, motion, planning
 from clients.unity_stub.client import StubClient, StubError
+from clients.unity_stub.scenarios import SCENARIOS, hmd_pose_message
+from clients.unity_stub.unity import Vec3
+from protocol.version import PACKED_HANDS_MINOR
 
 #: default targets the simulated robot reaches in the default scene
 DEFAULT_TARGET: dict[str, str | Sequence[float]] = {
@@ -78,6 +82,32 @@ def describe_result(r: dict[str, Any]) -> str:
     return f"{r['step']}: {r['how']}{rec}{plan}{detail}" + (f" ({figs})" if figs else "")
 
 
+#: the steps during which the operator stands in the scene, the headset streaming: the planner
+#: plans around the operator's avatar, and the robot stops if the operator comes too close
+IN_SCENE = ("target", "instrument_preview", "plan", "trajectory_preview", "confirm", "execute")
+
+
+async def patient_in_w(c: StubClient) -> Vec3:
+    """The patient's anatomy origin (MRI) in the headset's world W, from the simulated truth."""
+    world = await calibrate.truth(c)
+    T = world[("N", "W")].inv() @ world[("N", "O_head")] @ world[("O_head", "MRI")]
+    return T.p
+
+
+async def stand_in_scene(c: StubClient, patient: Vec3, rate_hz: float = 60.0) -> None:
+    """Stream the standing operator (head and both hands, looking at the patient) until
+    cancelled: what the headset sends while the operator plans and watches the robot."""
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    n = 0
+    packed = c.minor >= PACKED_HANDS_MINOR
+    while True:
+        pose = SCENARIOS["standing"](loop.time() - t0, patient)
+        await c.send(hmd_pose_message(pose, c.clock(), packed=packed))
+        n += 1
+        await asyncio.sleep(max(0.0, t0 + n / rate_hz - loop.time()))
+
+
 async def _set_target(c: StubClient, procedure: str, opts: Options) -> None:
     if opts.aim is not None:
         await c.request(
@@ -125,52 +155,75 @@ async def run_procedure(
     say(f"workflow {st['workflow']}: {st['procedure']}, {len(st['steps']) - 1} steps")
     preview: dict[str, Any] | None = None
     seen = 0
-    while st["step"] not in ("done", "aborted"):
-        step = st["step"]
-        say(f"[{step}] {st['next']}")
-        if step in ("hmd_calibration", "clicker_calibration", "patient_registration") or (
-            step == "robot_registration"
-        ):
-            if opts.use_stored and await _try_stored(c, step):
-                say("  accepted the stored result")
-            else:
-                r = await _calibration(c, step, opts, say)
-                say("  " + calibrate.describe(r).replace("\n", "\n  "))
-        elif step == "target":
-            await _set_target(c, procedure, opts)
-        elif step == "instrument_preview":
-            await c.request({"type": "workflow_advance", "step": step})
-        elif step == "plan":
-            preview = await planning.plan(c, target="navigation")
-            say("  " + planning.describe_trajectory(preview).replace("\n", "\n  "))
-        elif step in ("trajectory_preview", "confirm"):
-            if preview is None or preview["plan_id"] != st.get("plan_id"):
-                # not a preview of ours (another client's, or before a restart): plan again
-                preview = await planning.plan(c, target="navigation")
-                say("  " + planning.describe_trajectory(preview).replace("\n", "\n  "))
-                st = await workflow(c)
-                continue
-            # the planner re-checks the plan against the scene now, in its worker processes
-            # (a worker's first check loads the scene): longer than a joint move's confirm
-            started = await c.request(
-                {
-                    "type": "confirm_execute",
-                    "plan_id": preview["plan_id"],
-                    "lease_generation": preview["lease_generation"],
-                },
-                timeout=CONFIRM_TIMEOUT_S,
-            )
-            say(f"  confirmed: executing {started['plan_id']} ({started['duration_s']:.2f} s)")
-        elif step == "execute":
-            plan_id = st["plan_id"]
-            final = await motion.follow(c, plan_id, timeout=opts.step_timeout_s)
-            say(f"  motion {final['state']}" + (f": {final['message']}" if final["code"] else ""))
-        st = await _until_step_leaves(c, step, opts.step_timeout_s)
-        for r in st["completed"][seen:]:
-            say(f"  done {describe_result(r)}")
-        seen = len(st["completed"])
+    headset: asyncio.Task[None] | None = None
+    try:
+        while st["step"] not in ("done", "aborted"):
+            step = st["step"]
+            if step in IN_SCENE and headset is None:
+                headset = asyncio.ensure_future(stand_in_scene(c, await patient_in_w(c)))
+                await asyncio.sleep(0.5)  # the daemon's avatar of the operator is fresh
+            st, preview, seen = await _step(c, procedure, opts, say, st, preview, seen)
+    finally:
+        if headset is not None:
+            headset.cancel()
+            with contextlib.suppress(asyncio.CancelledError, ConnectionError):
+                await headset
     say(f"[{st['step']}] {st['next']}")
     return st
+
+
+async def _step(
+    c: StubClient,
+    procedure: str,
+    opts: Options,
+    say: Callable[[str], None],
+    st: dict[str, Any],
+    preview: dict[str, Any] | None,
+    seen: int,
+) -> tuple[dict[str, Any], dict[str, Any] | None, int]:
+    """Play the current step; the workflow's state once it has left it (or, after planning
+    again for a preview that was not ours, as it is now)."""
+    step = st["step"]
+    say(f"[{step}] {st['next']}")
+    if step in ("hmd_calibration", "clicker_calibration", "patient_registration") or (
+        step == "robot_registration"
+    ):
+        if opts.use_stored and await _try_stored(c, step):
+            say("  accepted the stored result")
+        else:
+            r = await _calibration(c, step, opts, say)
+            say("  " + calibrate.describe(r).replace("\n", "\n  "))
+    elif step == "target":
+        await _set_target(c, procedure, opts)
+    elif step == "instrument_preview":
+        await c.request({"type": "workflow_advance", "step": step})
+    elif step == "plan":
+        preview = await planning.plan(c, target="navigation")
+        say("  " + planning.describe_trajectory(preview).replace("\n", "\n  "))
+    elif step in ("trajectory_preview", "confirm"):
+        if preview is None or preview["plan_id"] != st.get("plan_id"):
+            # not a preview of ours (another client's, or before a restart): plan again
+            preview = await planning.plan(c, target="navigation")
+            say("  " + planning.describe_trajectory(preview).replace("\n", "\n  "))
+            return await workflow(c), preview, seen
+        # the planner re-checks the plan against the scene now, in its worker processes
+        # (a worker's first check loads the scene): longer than a joint move's confirm
+        started = await c.request(
+            {
+                "type": "confirm_execute",
+                "plan_id": preview["plan_id"],
+                "lease_generation": preview["lease_generation"],
+            },
+            timeout=CONFIRM_TIMEOUT_S,
+        )
+        say(f"  confirmed: executing {started['plan_id']} ({started['duration_s']:.2f} s)")
+    elif step == "execute":
+        final = await motion.follow(c, st["plan_id"], timeout=opts.step_timeout_s)
+        say(f"  motion {final['state']}" + (f": {final['message']}" if final["code"] else ""))
+    st = await _until_step_leaves(c, step, opts.step_timeout_s)
+    for r in st["completed"][seen:]:
+        say(f"  done {describe_result(r)}")
+    return st, preview, len(st["completed"])
 
 
 CALIBRATION_ATTEMPTS = 3
