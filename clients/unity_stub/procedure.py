@@ -41,6 +41,7 @@ DEFAULT_TARGET: dict[str, str | Sequence[float]] = {
 
 
 CONFIRM_TIMEOUT_S = 60.0
+PLAN_SETTLE_S = 0.5
 
 
 @dataclass
@@ -149,6 +150,9 @@ async def run_procedure(
     await calibrate.ensure_lease(c)
     await c.subscribe("execution")
     if start:
+        if opts.target is not None or opts.aim is not None:
+            # a target already set would count at once when the workflow reaches that step
+            await c.request({"type": "clear_target"}, timeout=30.0)
         st = await c.request({"type": "workflow_start", "procedure": procedure})
     else:
         st = await workflow(c)
@@ -198,6 +202,7 @@ async def _step(
     elif step == "instrument_preview":
         await c.request({"type": "workflow_advance", "step": step})
     elif step == "plan":
+        await asyncio.sleep(PLAN_SETTLE_S)  # after a stop: the robot brakes to rest first
         preview = await planning.plan(c, target="navigation")
         say("  " + planning.describe_trajectory(preview).replace("\n", "\n  "))
     elif step in ("trajectory_preview", "confirm"):
@@ -208,14 +213,22 @@ async def _step(
             return await workflow(c), preview, seen
         # the planner re-checks the plan against the scene now, in its worker processes
         # (a worker's first check loads the scene): longer than a joint move's confirm
-        started = await c.request(
-            {
-                "type": "confirm_execute",
-                "plan_id": preview["plan_id"],
-                "lease_generation": preview["lease_generation"],
-            },
-            timeout=CONFIRM_TIMEOUT_S,
-        )
+        try:
+            started = await c.request(
+                {
+                    "type": "confirm_execute",
+                    "plan_id": preview["plan_id"],
+                    "lease_generation": preview["lease_generation"],
+                },
+                timeout=CONFIRM_TIMEOUT_S,
+            )
+        except StubError as e:
+            # refused by the re-check at confirm (e.g. the robot was still braking when it was
+            # planned): the plan is refused and the workflow goes back to plan by itself
+            if e.code != "refused" or (await workflow(c))["step"] != "plan":
+                raise
+            say(f"  confirm refused: {e.message}: planning again")
+            return await workflow(c), None, seen
         say(f"  confirmed: executing {started['plan_id']} ({started['duration_s']:.2f} s)")
     elif step == "execute":
         final = await motion.follow(c, st["plan_id"], timeout=opts.step_timeout_s)
