@@ -332,19 +332,30 @@ async def test_the_service_follows_the_bus_and_stores_a_nudged_target_once_a_sec
             sub = await op.subscribe("workflow")
             await op.request({"type": "workflow_start", "procedure": "tms"})
             now = d.clock()
-            for k, proc in enumerate(("hmd", "pivot", "patient", "robot")):
+            for k, proc in enumerate(("hmd", "pivot")):
                 # another run's result (not this step's) changes nothing
                 d.events.emit(CalibrationStored(now, "robot" if k == 0 else "hmd", 9, 1, "", ""))
                 d.events.emit(CalibrationStored(now, proc, k + 1, k + 1, "s", "op"))
+            assert wf_step(d) == "patient_registration"
+            # a stored registration of another anatomy is never offered; one of the head is
+            assert d.store is not None
+            T = np.eye(4).tolist()
+            await d.store.put_registration("O_head<-MRI", {"T_O_head_MRI": T}, {"anatomy": "femur"})
+            await expect(op, {"type": "workflow_advance"}, "wrong_step", "no stored patient")
+            rid = await d.store.put_registration(
+                "O_head<-MRI", {"T_O_head_MRI": T}, {"anatomy": "head"}
+            )
+            st = await op.request({"type": "workflow_advance", "step": "patient_registration"})
+            assert st["completed"][-1]["how"] == "stored" and st["completed"][-1]["record"] == rid
+            d.events.emit(CalibrationStored(now, "robot", 4, 4, "s", "op"))
             assert wf_step(d) == "target"
             completed = svc.workflow.results  # type: ignore[attr-defined]
-            assert [completed[s].record for s in list(completed)] == [1, 2, 3, 4]
+            assert [completed[s].record for s in list(completed)] == [1, 2, rid, 4]
             d.events.emit(PreviewReady(now, "a" * 16, "joint_move", "s", "op"))  # not ours
             assert wf_step(d) == "target"
             d.events.emit(TargetSet(now, True, (0.01, 0.02, 0.03), "DLPFC_F3", "named"))
             assert wf_step(d) == "instrument_preview"
             await until(lambda: not svc._writes, 5.0, "the writes")  # type: ignore[attr-defined]
-            assert d.store is not None
             rows_before = (await d.store.latest_workflow_state()).id  # type: ignore[union-attr]
             audit_before = len(await d.store.audit(limit=100000))
             # the joystick: a target step every 50 ms for 1.5 s

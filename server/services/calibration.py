@@ -1067,7 +1067,13 @@ class CalibrationService(Service):
                 ErrorCode.refused, "patient registration refused: " + "; ".join(problems)
             )
         T_O_head_MRI = tf.invert(np.asarray(r["T_image_tracker"]))
-        meta = {"fiducials": names, "surface_points": len(run.surface), **figures}
+        anatomy = self._anatomy()
+        meta = {
+            "fiducials": names,
+            "surface_points": len(run.surface),
+            "anatomy": anatomy if isinstance(anatomy, str) else anatomy[0].split(":")[0],
+            **figures,
+        }
         rid, created = await self._store(
             "registrations", "O_head<-MRI", {"T_O_head_MRI": T_O_head_MRI}, meta
         )

@@ -215,6 +215,11 @@ class WorkflowService(Service):
             rec = await ctx.store.latest_registration(kind)
         if rec is None:
             return None
+        if step is Step.PATIENT_REGISTRATION:
+            # a registration of another anatomy (the head's, for a femur) is never offered
+            mesh = getattr(ctx.service("navigation"), "anatomy", None)
+            if mesh is None or rec.meta.get("anatomy") != mesh.name:
+                return None
         unix_now = getattr(ctx.clock, "unix_now", time.time)
         figures = {
             k: float(v)
