@@ -64,6 +64,15 @@ from protocol.topics import (
     TargetMessage,
     TopicName,
     TrackingMessage,
+    WorkflowMessage,
+)
+from protocol.workflow import (
+    GetWorkflow,
+    WorkflowAbort,
+    WorkflowAdvance,
+    WorkflowBack,
+    WorkflowStart,
+    WorkflowState,
 )
 
 
@@ -270,6 +279,11 @@ ClientMessage = Annotated[
     | CalibrationFinish
     | CalibrationCancel
     | HmdMarker
+    | WorkflowStart
+    | WorkflowAdvance
+    | WorkflowBack
+    | WorkflowAbort
+    | GetWorkflow
     | Bye,
     Field(discriminator="type"),
 ]
@@ -294,6 +308,7 @@ ServerMessage = Annotated[
     | PlanCancelled
     | CalibrationState
     | CalibrationResult
+    | WorkflowState
     | Bye
     | StatusMessage
     | FramesMessage
@@ -307,7 +322,8 @@ ServerMessage = Annotated[
     | InstrumentPreviewMessage
     | PlanningMessage
     | CalibrationMessage
-    | AvatarMessage,
+    | AvatarMessage
+    | WorkflowMessage,
     Field(discriminator="type"),
 ]
 

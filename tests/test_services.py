@@ -252,4 +252,4 @@ def test_service_sections_are_validated_like_device_sections() -> None:
     off = Daemon(load_config(None, {**DEVICES_OFF, "services.hmd.enabled": False}))
     names = [s.name for s in off._service_list]
     # the avatar service starts without the hmd one and reports itself unavailable
-    assert names == ["avatar", "execution", "navigation", "calibration", "planning"]
+    assert names == ["avatar", "execution", "navigation", "calibration", "planning", "workflow"]

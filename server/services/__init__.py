@@ -14,6 +14,7 @@ from server.services.hmd import HmdService
 from server.services.navigation import NavigationService
 from server.services.planning import PlanningService
 from server.services.slicer import SlicerService
+from server.services.workflow import WorkflowService
 
 SERVICES: tuple[type[Service], ...] = (
     HmdService,
@@ -22,6 +23,7 @@ SERVICES: tuple[type[Service], ...] = (
     NavigationService,
     CalibrationService,
     PlanningService,
+    WorkflowService,
     SlicerService,
     FoxgloveService,
 )

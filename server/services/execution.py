@@ -54,7 +54,13 @@ from protocol.execution import (
     Waypoint,
 )
 from protocol.topics import ExecutionMessage
-from server.events import DeviceEvent, MarkerLost
+from server.events import (
+    DeviceEvent,
+    ExecutionConfirmed,
+    ExecutionEnded,
+    MarkerLost,
+    PreviewReady,
+)
 from server.execution import (
     AuditRecord,
     Confirmed,
@@ -459,7 +465,9 @@ class ExecutionService(Service):
             self._last_progress = now
             self._publish_progress(plan, now)
 
-    def _end(self, plan_id: str, how: str, reason: Reason | None) -> None:
+    def _end(
+        self, plan_id: str, how: str, reason: Reason | None, by: tuple[str, str] = ("", "")
+    ) -> None:
         """Finish, stop or fault the executing plan; brake unless it finished."""
         ctx = self._ctx
         assert ctx is not None
@@ -480,6 +488,26 @@ class ExecutionService(Service):
             ctx.log.warning("execution %s: %s (%s)", how, reason.message, plan_id)
         self._flush_audit()
         self._publish_progress(plan_id, now, reason)
+        self._emit_ended(plan_id, reason, by)
+
+    def _emit_ended(
+        self, plan_id: str, reason: Reason | None, by: tuple[str, str] = ("", "")
+    ) -> None:
+        """Tell the bus a plan ended (done, stopped, faulted, refused): once per end."""
+        assert self._ctx is not None
+        st = self.lifecycle.status(plan_id)
+        self._ctx.events.emit(
+            ExecutionEnded(
+                self._ctx.clock(),
+                plan_id=plan_id,
+                kind=st.kind,
+                state=st.state.value,
+                code="" if reason is None else reason.code,
+                message="" if reason is None else reason.message,
+                session=by[0],
+                client=by[1],
+            )
+        )
 
     # -- requests ------------------------------------------------------------------------------
     def _require_robot(self) -> IiwaService:
@@ -544,6 +572,16 @@ class ExecutionService(Service):
         self._revalidate = {plan.plan_id: revalidate} if revalidate is not None else {}
         self._flush_audit()
         self._publish_progress(plan.plan_id, now)
+        self._ctx.events.emit(
+            PreviewReady(
+                now,
+                plan_id=plan.plan_id,
+                kind=plan.kind,
+                session=session_id,
+                client=client,
+                duration_s=float(plan.trajectory.duration),
+            )
+        )
 
     def plan_state(self, plan_id: str) -> PlanState | None:
         try:
@@ -599,7 +637,10 @@ class ExecutionService(Service):
         )
         self._flush_audit()
         if not isinstance(result, Confirmed):
-            self._publish_progress(msg.plan_id, now, Reason(result.code.value, result.message))
+            why = Reason(result.code.value, result.message)
+            self._publish_progress(msg.plan_id, now, why)
+            if self.plan_state(msg.plan_id) is PlanState.REFUSED:  # failed re-validation
+                self._emit_ended(msg.plan_id, why)
             raise ProtocolError(ErrorCode.refused, f"{result.code.value}: {result.message}")
         plan = self.lifecycle.plan(msg.plan_id)
         self._step()  # the supervisor now sees the confirmed execution: Allow, heartbeat on
@@ -610,12 +651,22 @@ class ExecutionService(Service):
             self.lifecycle.fault(msg.plan_id, ctx.clock(), reason)
             self._flush_audit()
             self._publish_progress(msg.plan_id, ctx.clock(), reason)
+            self._emit_ended(msg.plan_id, reason)
             raise ProtocolError(ErrorCode.refused, f"the robot did not start: {e}") from None
         self.lifecycle.start(msg.plan_id, ctx.clock())
         self._executing = msg.plan_id
         self._exec_request = started.request_id
         self._flush_audit()
         self._publish_progress(msg.plan_id, ctx.clock())
+        ctx.events.emit(
+            ExecutionConfirmed(
+                ctx.clock(),
+                plan_id=msg.plan_id,
+                kind=plan.kind,
+                session=req.session.session_id,
+                client=req.session.client,
+            )
+        )
         return ExecutionStarted(plan_id=msg.plan_id, duration_s=started.duration)
 
     async def _prepare_watch(self, plan_id: str) -> None:
@@ -641,14 +692,18 @@ class ExecutionService(Service):
         self._apply_check(await loop.run_in_executor(self._watch_thread, self._check_job, *args))
 
     def _on_stop(self, req: Request[StopMotion]) -> StopAck:
-        plan = self._executing
         why = req.msg.reason or "stop requested"
-        reason = Reason("stop_requested", f"{why} (by {req.session.client})")
+        return StopAck(stopped=self.stop_motion(why, req.session.client, req.session.session_id))
+
+    def stop_motion(self, why: str, by: str, session: str = "") -> str | None:
+        """Brake to a stop now (any caller: a stop is always allowed); the plan it stopped."""
+        plan = self._executing
+        reason = Reason("stop_requested", f"{why} (by {by})")
         if plan is not None:
-            self._end(plan, "stop", reason)
+            self._end(plan, "stop", reason, (session, by))
         elif self._iiwa is not None:
             self._iiwa.stop_motion(reason.message)
-        return StopAck(stopped=plan)
+        return plan
 
     # -- output --------------------------------------------------------------------------------
     def _publish_progress(self, plan_id: str, now: float, reason: Reason | None = None) -> None:
