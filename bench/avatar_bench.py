@@ -341,9 +341,9 @@ def main() -> None:
         "ratio": round(ratio, 2),
         "service_step_median_us": round(svc["median_us"], 1),
         "service_step_p99_us": round(svc["p99_us"], 1),
-        "watch_start_median_us": round(wat["watch at start"]["median_us"], 1),  # type: ignore[index]
-        "watch_start_p99_us": round(wat["watch at start"]["p99_us"], 1),  # type: ignore[index]
-        "watch_half_median_us": round(wat["watch halfway"]["median_us"], 1),  # type: ignore[index]
+        "watch_start_median_us": round(wat["watch at start"]["median_us"], 1),
+        "watch_start_p99_us": round(wat["watch at start"]["p99_us"], 1),
+        "watch_half_median_us": round(wat["watch halfway"]["median_us"], 1),
         "watch_kept_samples": wat["kept"],
     }
     print(json.dumps(result))
