@@ -25,6 +25,7 @@ import pytest
 
 from clients.unity_stub import cli, motion, procedure
 from clients.unity_stub.client import StubClient, StubError
+from devices.ndi.simulator import SimConfig as NdiSimConfig
 from server import transforms as tf
 from server.app import Daemon
 from server.calibration import pose_error
@@ -45,8 +46,11 @@ FAST: dict[str, Any] = {
     # plan starts the planner's worker: on a loaded machine longer than the default 30 s
     "services.planning.job_timeout_s": 120.0,
 }
-QUICK = ["--seconds", "3", "--poses", "10", "--points", "40"]
-OPTIONS = procedure.Options(hmd_seconds=3.0, pivot_poses=10, surface_points=40)
+QUICK = ["--seconds", "3", "--poses", "10", "--points", "80"]
+# 80 traced points: with 40, the registration's error on the simulated head (0.25 mm tracker
+# noise on both markers, levered over the probe) was once 3.4 mm / 2.5 deg at the goal
+OPTIONS = procedure.Options(hmd_seconds=3.0, pivot_poses=10, surface_points=80)
+NOISE_RMS_M = NdiSimConfig().noise_rms_m
 
 
 async def expect(c: StubClient, msg: dict[str, Any], code: str, text: str = "") -> str:
@@ -80,7 +84,9 @@ def placement_errors(d: Daemon, plan_id: str) -> dict[str, float]:
     patient = pose_error(G, est_reg)
     est_base = d.frames.get("N", "robot_base").T
     base = pose_error(tf.invert(w.T_N_robot_base) @ G, tf.invert(est_base) @ G)
+    lever = float(np.linalg.norm(G[:3, 3] - w.T_N_O_head[:3, 3]))
     return {
+        "lever_m": lever,
         "patient_mm": patient.translation[0] * 1e3,
         "patient_deg": math.degrees(patient.rotation[0]),
         "base_mm": base.translation[0] * 1e3,
@@ -100,13 +106,17 @@ def check_placement(e: dict[str, float]) -> None:
     assert e["robot_mm"] < 2.0 and e["robot_deg"] < 0.6
     # against the true anatomy: no more than the calibrations put into the goal plus the robot's
     # own error, and the calibrations' error no more than the patient registration's and the
-    # robot base's (measured against the truth) plus the tracked patient marker's noise when the
-    # plan was made (0.25 mm RMS per reading, levered to the goal: 0.5 mm, 0.1 deg)
+    # robot base's (measured against the truth) plus the noise of the tracked patient marker's
+    # reading when the plan was made: the simulated tracker draws 0.25 mm RMS in position and
+    # 0.25 mm / 0.1 m = 2.5 mrad RMS in rotation (markers about 100 mm apart); three times the
+    # RMS, the rotation levered over the marker-to-goal distance ("lever_m")
+    rot_rms = NOISE_RMS_M / 0.1
     assert e["total_mm"] <= e["chain_mm"] + e["robot_mm"] + 1e-6
     assert e["total_deg"] <= e["chain_deg"] + e["robot_deg"] + 1e-6
-    assert e["chain_mm"] < e["patient_mm"] + e["base_mm"] + 0.5
-    assert e["chain_deg"] < e["patient_deg"] + e["base_deg"] + 0.1
-    # what these short runs give (4 fiducials with 1 mm FLE and 40 surface points; 4 robot
+    marker_mm = 3e3 * (NOISE_RMS_M + e["lever_m"] * rot_rms)
+    assert e["chain_mm"] < e["patient_mm"] + e["base_mm"] + marker_mm
+    assert e["chain_deg"] < e["patient_deg"] + e["base_deg"] + math.degrees(3 * rot_rms)
+    # what these short runs give (4 fiducials with 1 mm FLE and 80 surface points; 4 robot
     # poses): the registration's rotation about the head dominates
     assert e["patient_mm"] < 3.0 and e["patient_deg"] < 3.0
     assert e["base_mm"] < 3.0 and e["base_deg"] < 0.5
