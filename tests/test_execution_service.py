@@ -287,8 +287,13 @@ async def test_the_iiwa_adapter_emits_typed_events(tmp_path: Path) -> None:
     await d.start()
     try:
         await _until(lambda: rig.robot_ready(d), 30.0, "the simulated robot to be commanding")
-        states = [e.new for e in seen if isinstance(e, FriStateChanged)]
-        assert states[-1] == "COMMANDING_ACTIVE" and "MONITORING_READY" in states
+
+        def states() -> list[str]:
+            return [e.new for e in seen if isinstance(e, FriStateChanged)]
+
+        # the events come through the FRI process's pipe, after the shared state says so
+        await _until(lambda: states()[-1:] == ["COMMANDING_ACTIVE"], 10.0, "the state event")
+        assert "MONITORING_READY" in states()
         assert any(isinstance(e, FriQualityChanged) for e in seen)
         assert all(e.source == "iiwa" for e in seen)
     finally:

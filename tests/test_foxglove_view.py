@@ -405,14 +405,18 @@ async def test_a_foxglove_client_sees_frames_joints_urdf_and_health(
         await until(lambda: "/scene" in {t for _, t in fox._subs}, 5.0, "the subscription")
         path = np.random.default_rng(5).uniform(-0.5, 0.5, size=(12, 3))
         fox.show_trajectory(path)
-        up = await c.message("/scene", where=lambda m: bool(m.entities))
-        ent = up.entities[0]
-        assert (ent.id, ent.frame_id) == ("trajectory", "robot_base")
+        # (the view also draws what the pipelines hold, e.g. the clicker's ray: wait for this one)
+        up = await c.message(
+            "/scene", where=lambda m: any(e.id == "trajectory" for e in m.entities)
+        )
+        (ent,) = [e for e in up.entities if e.id == "trajectory"]
+        assert ent.frame_id == "robot_base"
         pts = [[p.x, p.y, p.z] for p in ent.lines[0].points]
         assert np.allclose(pts, path, atol=1e-12)
         fox.clear("trajectory")
-        up = await c.message("/scene", where=lambda m: bool(m.deletions))
-        assert up.deletions[0].id == "trajectory"
+        up = await c.message(
+            "/scene", where=lambda m: any(d.id == "trajectory" for d in m.deletions)
+        )
     assert fox.counters["errors"] == 0 and fox.status().ok
 
 
