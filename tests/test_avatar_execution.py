@@ -111,6 +111,7 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
             p_W = (tf.invert(T_base_W_true) @ np.append(p_base, 1.0))[:3]
             rest = np.array(SCENARIOS["standing"](0.0, DEFAULT_PATIENT_IN_W).right_wrist)
             q0 = sim_q(d)
+            await until(lambda: rig.robot_ready(d), 30.0, "the robot and both markers tracked")
             await motion.confirm(op, preview)
             await until(lambda: np.max(np.abs(sim_q(d) - q0)) > 0.01, 10.0, "the robot moving")
             # the right hand reaches toward that point at 0.8 m/s and goes on until it is there
@@ -212,6 +213,7 @@ async def test_a_headset_gone_silent_mid_motion_stops_it_and_refuses_the_next_co
             await until(lambda: not d.services["avatar"].state.stale, 10.0, "a fresh avatar")  # type: ignore[attr-defined]
             preview = await planning.plan(op, pose=pose_msg(target))
             q0 = sim_q(d)
+            await until(lambda: rig.robot_ready(d), 30.0, "the robot and both markers tracked")
             await motion.confirm(op, preview)
             await until(lambda: np.max(np.abs(sim_q(d) - q0)) > 0.01, 10.0, "the robot moving")
             headset.running = False  # the headset stops streaming; the client stays connected
@@ -246,6 +248,7 @@ async def test_without_the_avatar_service_placements_plan_and_run_as_before(
         await op.subscribe("execution")
         preview = await planning.plan(op, pose=pose_msg(target))
         assert preview["operator_shapes"] == 0  # no headset: no hand capsules either
+        await until(lambda: rig.robot_ready(d), 30.0, "the robot and both markers tracked")
         await motion.confirm(op, preview)  # no headset streams: the plan does not watch it
         final = await motion.follow(op, preview["plan_id"], timeout=60.0)
         assert final["state"] == "done", (final.get("code"), final.get("message"))
