@@ -33,7 +33,7 @@ import math
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Awaitable, Callable, Sequence
 from typing import Any
 
 from clients.unity_stub import calibrate, motion, planning, procedure
@@ -373,39 +373,53 @@ async def _confirm_follow(c: StubClient, preview: dict[str, Any], ask: bool) -> 
     return 0 if final["state"] == "done" else 1
 
 
-async def cmd_lease(args: argparse.Namespace) -> int:
+async def _as_lease_holder(
+    args: argparse.Namespace,
+    body: Callable[[StubClient], Awaitable[int]],
+    *,
+    force: bool,
+    simulated: str = "",
+) -> int:
+    """Connect as an operator, hold the control lease, run ``body``; a refusal is one line.
+    ``simulated`` names a command that needs a simulated daemon (and the first clock probes)."""
     c = _motion_client(args)
-    await c.connect()
+    welcome = await c.connect()
     try:
-        if not await _ensure_lease(c, args.force):
+        if simulated and "sim" not in welcome.get("topics", []):
+            print(
+                f"rams-stub: {simulated} needs a simulated daemon (the sim topic)", file=sys.stderr
+            )
             return 1
-        print("holding the control lease; Ctrl-C releases it", file=sys.stderr)
-        await asyncio.Event().wait()
-    finally:
-        await c.close()
-    return 0
-
-
-async def cmd_move_to(args: argparse.Namespace) -> int:
-    c = _motion_client(args)
-    await c.connect()
-    try:
-        if not await _ensure_lease(c, args.force_lease):
+        if not await _ensure_lease(c, force):
             return 1
-        return await _preview_confirm_follow(c, args, ask=not args.yes)
+        if simulated:
+            await asyncio.sleep(0.5)  # the daemon's first clock probes of this client
+        return await body(c)
     except StubError as e:
-        print(f"rams-stub: refused: {e.message}", file=sys.stderr)
+        print(f"rams-stub: refused: {e.code}: {e.message}", file=sys.stderr)
         return 1
     finally:
         await c.close()
 
 
+async def cmd_lease(args: argparse.Namespace) -> int:
+    async def hold(c: StubClient) -> int:
+        print("holding the control lease; Ctrl-C releases it", file=sys.stderr)
+        await asyncio.Event().wait()
+        return 0
+
+    return await _as_lease_holder(args, hold, force=args.force)
+
+
+async def cmd_move_to(args: argparse.Namespace) -> int:
+    async def move(c: StubClient) -> int:
+        return await _preview_confirm_follow(c, args, ask=not args.yes)
+
+    return await _as_lease_holder(args, move, force=args.force_lease)
+
+
 async def cmd_plan(args: argparse.Namespace) -> int:
-    c = _motion_client(args)
-    await c.connect()
-    try:
-        if not await _ensure_lease(c, args.force_lease):
-            return 1
+    async def plan(c: StubClient) -> int:
         if args.navigation:
             preview = await planning.plan(c, target="navigation", speed_factor=args.speed)
         else:
@@ -415,19 +429,12 @@ async def cmd_plan(args: argparse.Namespace) -> int:
         if args.no_confirm:
             return 0
         return await _confirm_follow(c, preview, ask=not args.yes)
-    except StubError as e:
-        print(f"rams-stub: refused: {e.code}: {e.message}", file=sys.stderr)
-        return 1
-    finally:
-        await c.close()
+
+    return await _as_lease_holder(args, plan, force=args.force_lease)
 
 
 async def cmd_edit(args: argparse.Namespace) -> int:
-    c = _motion_client(args)
-    await c.connect()
-    try:
-        if not await _ensure_lease(c, args.force_lease):
-            return 1
+    async def edit(c: StubClient) -> int:
         preview = {"plan_id": args.plan_id}
         if args.joints is not None:
             new = await planning.edit(c, preview, args.index, joints=_joints_of(args))
@@ -437,11 +444,8 @@ async def cmd_edit(args: argparse.Namespace) -> int:
         if args.no_confirm:
             return 0
         return await _confirm_follow(c, new, ask=not args.yes)
-    except StubError as e:
-        print(f"rams-stub: refused: {e.code}: {e.message}", file=sys.stderr)
-        return 1
-    finally:
-        await c.close()
+
+    return await _as_lease_holder(args, edit, force=args.force_lease)
 
 
 CONSOLE_HELP = """commands:
@@ -584,15 +588,7 @@ async def cmd_sim_clicker(args: argparse.Namespace) -> int:
 
 
 async def cmd_calibrate(args: argparse.Namespace) -> int:
-    c = _motion_client(args)
-    welcome = await c.connect()
-    try:
-        if "sim" not in welcome.get("topics", []):
-            print("rams-stub: calibrate needs a simulated daemon (the sim topic)", file=sys.stderr)
-            return 1
-        if not await _ensure_lease(c, args.force_lease):
-            return 1
-        await asyncio.sleep(0.5)  # the daemon's first clock probes of this client
+    async def run(c: StubClient) -> int:
         result: dict[str, Any]
         if args.procedure == "hmd":
             noise = calibrate.HmdNoise().scaled(args.hmd_noise)
@@ -622,23 +618,12 @@ async def cmd_calibrate(args: argparse.Namespace) -> int:
                 return 1
         print(calibrate.describe(result))
         return 0
-    except StubError as e:
-        print(f"rams-stub: {e.code}: {e.message}", file=sys.stderr)
-        return 1
-    finally:
-        await c.close()
+
+    return await _as_lease_holder(args, run, force=args.force_lease, simulated="calibrate")
 
 
 async def cmd_procedure(args: argparse.Namespace) -> int:
-    c = _motion_client(args)
-    welcome = await c.connect()
-    try:
-        if "sim" not in welcome.get("topics", []):
-            print("rams-stub: procedure needs a simulated daemon (the sim topic)", file=sys.stderr)
-            return 1
-        if not await _ensure_lease(c, args.force_lease):
-            return 1
-        await asyncio.sleep(0.5)  # the daemon's first clock probes of this client
+    async def run(c: StubClient) -> int:
         opts = procedure.Options(
             hmd_seconds=args.seconds,
             pivot_poses=args.poses,
@@ -656,11 +641,8 @@ async def cmd_procedure(args: argparse.Namespace) -> int:
             start=not args.resume,
         )
         return 0 if final["step"] == "done" else 1
-    except StubError as e:
-        print(f"rams-stub: {e.code}: {e.message}", file=sys.stderr)
-        return 1
-    finally:
-        await c.close()
+
+    return await _as_lease_holder(args, run, force=args.force_lease, simulated="procedure")
 
 
 COMMANDS = {
