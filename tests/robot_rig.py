@@ -45,6 +45,14 @@ def robot_ready(d: Daemon) -> bool:
     )
 
 
+def avatar_current(d: Daemon) -> bool:
+    """The operator's avatar is fresh and placed in robot_base (the planner and the operator watch
+    see it): a test waits for this just before the request that depends on it, since on a loaded
+    machine a sample computed a moment ago may already have aged past the 0.2 s budget."""
+    s = d.services["avatar"].fresh_state()  # type: ignore[attr-defined]
+    return not s.stale and s.shapes_base is not None
+
+
 @contextlib.asynccontextmanager
 async def simulated_daemon(tmp_path: Path, **overrides: Any) -> AsyncIterator[Daemon]:
     """``ramsd`` in-process on an ephemeral port, robot ready to be commanded."""

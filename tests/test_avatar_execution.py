@@ -96,11 +96,7 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
         await op.subscribe("execution")
         stream = asyncio.ensure_future(headset.run(op))
         try:
-            await until(
-                lambda: not d.services["avatar"].state.stale,  # type: ignore[attr-defined]
-                10.0,
-                "a fresh avatar",
-            )
+            await until(lambda: rig.avatar_current(d), 10.0, "a fresh avatar")
             preview = await planning.plan(op, pose=pose_msg(target))
             assert preview["operator_shapes"] == 8  # the avatar's sphere and seven capsules
             operator = next(c for c in preview["clearances"] if c["obstacle"] == "operator")
@@ -112,6 +108,7 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
             rest = np.array(SCENARIOS["standing"](0.0, DEFAULT_PATIENT_IN_W).right_wrist)
             q0 = sim_q(d)
             await until(lambda: rig.robot_ready(d), 30.0, "the robot and both markers tracked")
+            await until(lambda: rig.avatar_current(d), 10.0, "a fresh avatar")
             await motion.confirm(op, preview)
             await until(lambda: np.max(np.abs(sim_q(d) - q0)) > 0.01, 10.0, "the robot moving")
             # the right hand reaches toward that point at 0.8 m/s and goes on until it is there
@@ -210,10 +207,11 @@ async def test_a_headset_gone_silent_mid_motion_stops_it_and_refuses_the_next_co
         assert (await motion.follow(op, back["plan_id"], timeout=60.0))["state"] == "done"
         stream = asyncio.ensure_future(headset.run(op))
         try:
-            await until(lambda: not d.services["avatar"].state.stale, 10.0, "a fresh avatar")  # type: ignore[attr-defined]
+            await until(lambda: rig.avatar_current(d), 10.0, "a fresh avatar")
             preview = await planning.plan(op, pose=pose_msg(target))
             q0 = sim_q(d)
             await until(lambda: rig.robot_ready(d), 30.0, "the robot and both markers tracked")
+            await until(lambda: rig.avatar_current(d), 10.0, "a fresh avatar")
             await motion.confirm(op, preview)
             await until(lambda: np.max(np.abs(sim_q(d) - q0)) > 0.01, 10.0, "the robot moving")
             headset.running = False  # the headset stops streaming; the client stays connected

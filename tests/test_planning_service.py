@@ -363,7 +363,7 @@ async def test_plan_preview_confirm_places_the_coil_and_the_tracker_follows(
     async with rig.operator(d.port) as op:
         await op.subscribe("execution")
         stream = asyncio.ensure_future(headset.run(op))
-        await until(lambda: not d.services["avatar"].state.stale, 10.0, "a fresh avatar")  # type: ignore[attr-defined]
+        await until(lambda: rig.avatar_current(d), 10.0, "a fresh avatar")
         preview = await planning.plan(op, pose=pose_msg(target))
         assert preview["operator_shapes"] == 8  # the avatar's sphere and seven capsules
         assert preview["type"] == "trajectory_preview" and len(preview["plan_id"]) == 16
@@ -393,6 +393,7 @@ async def test_plan_preview_confirm_places_the_coil_and_the_tracker_follows(
         await asyncio.sleep(0.2)
         np.testing.assert_allclose(sim_q(d), q0, atol=1e-6)  # a preview moves nothing
         # confirm through the execution service's lifecycle
+        await until(lambda: rig.avatar_current(d), 10.0, "a fresh avatar")
         started = await motion.confirm(op, preview)
         assert started["plan_id"] == preview["plan_id"]
         final = await motion.follow(op, preview["plan_id"], timeout=60.0)

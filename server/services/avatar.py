@@ -352,6 +352,7 @@ class AvatarService(Service):
             f"the newest headset sample is {age:.2f} s old (budget "
             f"{self.config.stale_after_s:.2f} s): the operator is a conservative volume"
         )
+        ctx.log.warning("avatar: %s", reason)
         shapes: tuple[Shape, ...] = ()
         base: tuple[Shape, ...] | None = None
         if self._head_W is not None:

@@ -1124,9 +1124,13 @@ class PlanningService(Service):
         t, pairs = hit
         self.counters.revalidation_refusals += 1
         what = ", ".join(f"{a} with {b}" for a, b in pairs[:3]) or "an obstacle"
+        avatar = self._avatar()
+        state = getattr(avatar, "state", None)
+        stale = f": {state.reason}" if state is not None and state.stale and operator else ""
         return Reason(
             "collision",
-            f"the motion now collides at t = {t:.2f} s ({what}; {len(operator)} operator shapes)",
+            f"the motion now collides at t = {t:.2f} s ({what}; {len(operator)} operator "
+            f"shapes{stale})",
         )
 
 
