@@ -30,9 +30,11 @@ from server.igtl import (
     status_message,
     transform_message,
 )
+from server.navigation.instruments import DrillInjector, Figure8Coil, coil_mesh
 from server.navigation.loaders import load_builtin
 from server.services.slicer import SlicerService
 from tests.conftest import MakeDaemon
+from tests.robot_rig import SIMULATED, robot_ready
 from tests.waiting import until
 
 SIM_TRACKER = {"devices.ndi.mode": "simulated", "services.slicer.enabled": True}
@@ -132,6 +134,28 @@ def test_a_mesh_is_sent_as_polydata_in_millimetres() -> None:
     assert cells.tolist() == [[3, 0, 1, 2], [3, 0, 1, 3]]
 
 
+def _polydata_points(body: bytes) -> np.ndarray:
+    """A POLYDATA body's points (mm), read from the standard's layout: ten big-endian u32
+    counts (points, vertices, vertex bytes, lines, line bytes, polygons, polygon bytes, strips,
+    strip bytes, attributes), then the points as big-endian float32 x, y, z."""
+    n = struct.unpack_from(">I", body)[0]
+    return np.frombuffer(body, dtype=">f4", count=3 * n, offset=40).reshape(n, 3).astype(float)
+
+
+def _polydata_triangles(body: bytes) -> np.ndarray:
+    counts = struct.unpack_from(">10I", body)
+    n_points, n_vertex_bytes, n_line_bytes, n_polys, n_poly_bytes = (
+        counts[0],
+        counts[2],
+        counts[4],
+        counts[5],
+        counts[6],
+    )
+    offset = 40 + 12 * n_points + n_vertex_bytes + n_line_bytes
+    cells = np.frombuffer(body, dtype=">u4", count=n_poly_bytes // 4, offset=offset)
+    return cells.reshape(n_polys, 4).astype(np.int64)
+
+
 # -- over TCP ------------------------------------------------------------------------------------
 def _bridge(d: Any) -> SlicerService:
     s = d.services["slicer"]
@@ -192,14 +216,19 @@ async def test_slicer_sees_the_tracked_tools_where_the_frame_graph_has_them(
         client.stop()
 
 
-async def _read_messages(port: int, until_types: set[str], timeout: float = 20.0) -> list[Any]:
+async def _read_messages(
+    port: int, until_types: set[str], timeout: float = 20.0, names: frozenset[str] = frozenset()
+) -> list[Any]:
+    """Messages from a fresh connection until each type (and each device name) has come."""
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     dec = IgtlDecoder()
     got: list[Any] = []
     try:
         async with asyncio.timeout(timeout):
-            while not until_types <= {r.message_type for r in got} or (
-                "STATUS" in until_types and not any(r.device_name == "ndi" for r in got)
+            while (
+                not until_types <= {r.message_type for r in got}
+                or ("STATUS" in until_types and not any(r.device_name == "ndi" for r in got))
+                or not names <= {r.device_name for r in got}
             ):
                 data = await reader.read(1 << 20)
                 assert data, "the bridge closed the connection"
@@ -213,8 +242,11 @@ async def test_slicer_gets_the_anatomy_once_and_device_status(make_daemon: MakeD
     d = await make_daemon(**SIM_TRACKER, **{"services.slicer.port": 0})
     bridge = _bridge(d)
     got = await _read_messages(bridge.port, {"POLYDATA", "STATUS"}, timeout=60.0)
-    meshes = [r for r in got if r.message_type == "POLYDATA"]
-    assert len(meshes) == 1 and meshes[0].device_name == "Anatomy"
+    # the anatomy once (the instrument's POLYDATA, under its own name, may come after it)
+    meshes = [r for r in got if r.message_type == "POLYDATA" and r.device_name == "Anatomy"]
+    assert len(meshes) == 1 and got.index(meshes[0]) == min(
+        i for i, r in enumerate(got) if r.message_type == "POLYDATA"
+    )
     counts = struct.unpack_from(">10I", meshes[0].body)
     mesh = load_builtin("head")
     assert (counts[0], counts[5]) == (len(mesh.vertices), len(mesh.faces))
@@ -227,11 +259,21 @@ async def test_slicer_gets_the_anatomy_once_and_device_status(make_daemon: MakeD
 async def test_the_anatomy_follows_the_navigation_procedure(make_daemon: MakeDaemon) -> None:
     femur = {"services.navigation.procedure": "femoroplasty", "services.slicer.port": 0}
     d = await make_daemon(**{"services.slicer.enabled": True}, **femur)
-    got = await _read_messages(_bridge(d).port, {"POLYDATA"}, timeout=60.0)
-    (mesh_msg,) = [r for r in got if r.message_type == "POLYDATA"]
+    got = await _read_messages(
+        _bridge(d).port, {"POLYDATA"}, timeout=60.0, names=frozenset({"Anatomy", "Instrument"})
+    )
+    (mesh_msg,) = [r for r in got if r.message_type == "POLYDATA" and r.device_name == "Anatomy"]
     counts = struct.unpack_from(">10I", mesh_msg.body)
     mesh = load_builtin("femur")  # what navigation loaded for femoroplasty, not the head
     assert (counts[0], counts[5]) == (len(mesh.vertices), len(mesh.faces))
+    # and the instrument is the femoroplasty drill: a bit and a body along z (mm), no wings
+    (inst,) = [r for r in got if r.message_type == "POLYDATA" and r.device_name == "Instrument"]
+    drill = DrillInjector()
+    pts = _polydata_points(inst.body)
+    length_mm = 1000 * (drill.bit_length + drill.body_length)
+    assert pts[:, 2].min() == pytest.approx(-length_mm, abs=0.01)
+    assert pts[:, 2].max() == pytest.approx(0.0, abs=0.01)  # the bit's tip is the TCP
+    assert np.ptp(pts[:, 0]) == pytest.approx(2000 * drill.body_radius, abs=0.01)
 
 
 async def test_a_peer_sending_garbage_is_closed_and_the_others_keep_streaming(
@@ -306,5 +348,56 @@ async def test_a_point_from_slicer_becomes_the_target_only_by_the_lease_holder(
             with pytest.raises(StubError) as e:
                 await op.request(accept)
             assert e.value.code == "invalid_message" and "no target" in e.value.message
+    finally:
+        client.stop()
+
+
+async def test_slicer_gets_the_instrument_beside_the_anatomy_and_the_robots_tcp(
+    make_daemon: MakeDaemon,
+) -> None:
+    d = await make_daemon(
+        **SIMULATED,
+        **{
+            "services.slicer.enabled": True,
+            "services.slicer.port": 0,
+            "services.slicer.anatomy": "none",
+        },
+    )
+    await until(lambda: robot_ready(d), 30.0, "the simulated robot and the markers")
+    bridge = _bridge(d)
+    nav: Any = d.services["navigation"]
+    coil = nav.instrument
+    assert isinstance(coil, Figure8Coil)
+    # the mesh: POLYDATA "Instrument", in its TCP frame, millimetres. pyigtl's client skips
+    # POLYDATA (its PolyDataMessage cannot unpack one), so it is read by the layout here
+    got = await _read_messages(bridge.port, {"POLYDATA"}, timeout=60.0)
+    (msg,) = [r for r in got if r.message_type == "POLYDATA"]
+    assert msg.device_name == "Instrument"
+    pts, cells = _polydata_points(msg.body), _polydata_triangles(msg.body)
+    mesh = coil_mesh(coil)
+    assert pts.shape == mesh.vertices.shape and len(cells) == len(mesh.faces)
+    assert np.all(cells[:, 0] == 3) and cells[:, 1:].max() < len(pts)
+    # two wings side by side: 2 x 45 mm radius + 90 mm between their centres = 180 mm across
+    across = 2 * coil.wing_outer_radius + coil.wing_separation
+    assert np.ptp(pts[:, 0]) == pytest.approx(1000 * across, abs=0.01)
+    assert 100.0 < np.ptp(pts[:, 0]) < 200.0  # mm: a figure-8 coil is 0.1-0.2 m across
+    assert pts[:, 2].max() == pytest.approx(1000 * coil.shell_thickness, abs=0.01)  # the bottom
+    # the robot's TCP: the measured flange times the coil's mount, on the robot and in the image
+    client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=bridge.port)
+    try:
+        on_robot = await _wait_message(client, "ToolTcpToRobotBase")
+        in_image = await _wait_message(client, "ToolTcpToImage")
+        assert on_robot is not None and in_image is not None
+        M = np.asarray(on_robot.matrix)
+        T = d.frames.get("robot_base", "flange").T @ coil.T_flange_tcp  # the robot holds still
+        assert np.allclose(M[:3, :3], T[:3, :3], atol=1e-5)
+        assert np.allclose(M[:3, 3], 1000 * T[:3, 3], atol=0.01)
+        assert d.world is not None  # and where the simulated robot's tool really is
+        truth = {(p, c): X for p, c, X in d.world.truth_edges()}
+        T_true = truth[("robot_base", "flange")] @ truth[("flange", "tool_tcp")]
+        assert np.allclose(M[:3, 3], 1000 * T_true[:3, 3], atol=0.1)
+        # in the image: through the tracker (the head marker's noise, a later sample), 3 mm
+        T_img = d.frames.get("MRI", "tool_tcp").T
+        assert np.allclose(np.asarray(in_image.matrix)[:3, 3], 1000 * T_img[:3, 3], atol=3.0)
     finally:
         client.stop()

@@ -136,3 +136,10 @@ def drill_mesh(drill: DrillInjector | None = None, sections: int = 32) -> Mesh:
         _part(body, translation(0.0, 0.0, -d.bit_length - d.body_length / 2.0)),
     ]
     return _join(parts, d.name)
+
+
+def instrument_mesh(instrument: Figure8Coil | DrillInjector) -> Mesh:
+    """The display mesh of ``instrument`` in its TCP frame (``tool_tcp``, metres)."""
+    if isinstance(instrument, Figure8Coil):
+        return coil_mesh(instrument)
+    return drill_mesh(instrument)

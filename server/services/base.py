@@ -119,6 +119,13 @@ def anatomy_for(ctx: ServiceContext, choice: AnatomyChoice) -> Any:
     return getattr(nav, "anatomy", None)
 
 
+def instrument_for(ctx: ServiceContext) -> Any:
+    """The procedure's instrument (navigation's ``Figure8Coil`` or ``DrillInjector``, with its
+    ``T_flange_tcp``), or None without the navigation service."""
+    nav: Any = ctx.service("navigation")
+    return None if nav is None else getattr(nav, "instrument", None)
+
+
 class PoolOnce(Generic[T]):
     """A value computed in the worker pool on first demand (e.g. a mesh packed for a viewer)
     and shared by every awaiter, again only when its ``key`` changes; ``None`` when the job

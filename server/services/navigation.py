@@ -26,6 +26,9 @@ The thin asyncio shell around ``server/navigation`` (pure). Protocol 1.7 (``prot
   the surface; ``set_target`` / ``clear_target`` (operator) by name or MRI coordinates. The
   ``target`` topic carries the hover hit and the target, in ``MRI`` and in ``W`` when the overlay
   chain ``W <- MRI`` exists (else the reason).
+- **Mount**: the instrument's TCP in the flange frame (``coil_tcp_in_flange_m`` or
+  ``drill_tcp_in_flange_m``) is the static edge ``flange <- tool_tcp`` (source ``navigation``),
+  so ``robot_base <- tool_tcp`` is the measured flange times the mount.
 - **Instrument**: the TMS coil or drill TCP pose for the target (the pure calculators), kept in
   the frame graph as the static edge ``MRI <- instrument_target`` (source ``navigation``;
   removed with the target) and published on ``instrument_preview`` with
@@ -102,6 +105,7 @@ if TYPE_CHECKING:
 SIMULATED_TRUTH = "simulated_truth"
 SOURCE = "navigation"
 INSTRUMENT_FRAME = "instrument_target"
+TCP_FRAME = "tool_tcp"  # the instrument's TCP, mounted on the flange (``flange <- tool_tcp``)
 BUILTIN_BY_PROCEDURE = {"tms": "head", "femoroplasty": "femur"}
 MESH_NAMES = ("head", "cortex", "femur", "anatomy", "instrument")
 BULK_QUEUED = 2  # mesh chunks waiting per session at most (the producer waits for room)
@@ -321,6 +325,11 @@ class NavigationService(Service):
         )
         ctx.register(GetMesh, self._on_get_mesh, Rule.any, since_minor=NAVIGATION_MINOR)
         ctx.register(SimClicker, self._on_sim_clicker, Rule.operator, since_minor=NAVIGATION_MINOR)
+        # the instrument's mount (config): ``robot_base <- tool_tcp`` is the flange's measured pose
+        # times it, for every viewer (the Slicer bridge's ToolTcpToImage, Foxglove's /tf)
+        ctx.frames.set(
+            "flange", TCP_FRAME, self.instrument.T_flange_tcp, source=SOURCE, static=True
+        )
         builtin = cfg.builtin()
         if ctx.world is not None and builtin is not None:
             ctx.world.set_anatomy(builtin)
@@ -352,6 +361,7 @@ class NavigationService(Service):
         self._work.shutdown(wait=True, cancel_futures=True)
         if self._ctx is not None:
             self._ctx.frames.remove("MRI", INSTRUMENT_FRAME)
+            self._ctx.frames.remove("flange", TCP_FRAME)
 
     def status(self) -> ServiceStatus:
         counters = dict(self.counters)

@@ -3,11 +3,14 @@
 Slicer's OpenIGTLinkIF module (or PLUS, or any OpenIGTLink peer) connects as a client and gets:
 
 - ``TRANSFORM`` messages at ``rate_hz`` for every configured transform the frame graph can
-  answer (tracked tools, the patient registration, the robot's flange and TCP, the instrument
-  target), named PLUS-style ``<From>To<To>`` (``ClickerToTracker`` maps clicker coordinates
-  into tracker coordinates), in millimetres;
-- ``POLYDATA`` of the anatomy (``Anatomy``, in the image frame ``MRI``, mm) once per
-  connection, packed in the worker pool;
+  answer (tracked tools, the patient registration, the robot's flange and TCP: ``tool_tcp``,
+  mounted on the flange by navigation, in the image as ``ToolTcpToImage`` and on the robot as
+  ``ToolTcpToRobotBase``; the instrument target), named PLUS-style ``<From>To<To>``
+  (``ClickerToTracker`` maps clicker coordinates into tracker coordinates), in millimetres;
+- ``POLYDATA`` once per connection, packed in the worker pool: the anatomy (``Anatomy``, in the
+  image frame ``MRI``, mm), then the procedure's instrument (``Instrument``: navigation's TMS
+  coil or drill, in its TCP frame ``tool_tcp``, mm; put it under ``ToolTcpToImage`` and it sits
+  where the robot holds it, beside the anatomy);
 - ``STATUS`` once a second for each device (code 1 OK, 13 not ready, 2 fault).
 
 A peer may send a ``POINT`` or a ``TRANSFORM`` in image coordinates (RAS, mm) as a proposed
@@ -57,7 +60,11 @@ from server.services.base import (
     ServiceContext,
     ServiceStatus,
     anatomy_for,
+    instrument_for,
 )
+
+ANATOMY_NAME = "Anatomy"  # POLYDATA device names: Slicer names its model nodes after them
+INSTRUMENT_NAME = "Instrument"
 
 DEFAULT_TRANSFORMS: dict[str, tuple[str, str]] = {
     # name: (target frame, source frame); the matrix maps source coordinates into target ones
@@ -70,6 +77,7 @@ DEFAULT_TRANSFORMS: dict[str, tuple[str, str]] = {
     "RobotBaseToTracker": ("N", "robot_base"),
     "FlangeToRobotBase": ("robot_base", "flange"),
     "ToolTcpToImage": ("MRI", "tool_tcp"),
+    "ToolTcpToRobotBase": ("robot_base", "tool_tcp"),
     "TargetToImage": ("MRI", "instrument_target"),
 }
 
@@ -131,6 +139,7 @@ class SlicerService(Service):
         self._peers: set[_Peer] = set()
         self._tasks: list[asyncio.Task[None]] = []
         self._mesh: PoolOnce[bytes] = PoolOnce("the Slicer anatomy mesh")
+        self._instrument_mesh: PoolOnce[bytes] = PoolOnce("the Slicer instrument mesh")
         self.port = 0
         self.proposal: Proposal | None = None
         self.counters = {
@@ -166,6 +175,7 @@ class SlicerService(Service):
                 await t
         self._tasks = []
         await self._mesh.cancel()
+        await self._instrument_mesh.cancel()
         if self._server is not None:
             self._server.close()
         for p in list(self._peers):
@@ -198,10 +208,10 @@ class SlicerService(Service):
         self.counters["connections"] += 1
         ctx.log.info("OpenIGTLink peer connected: %s", peer.address)
         try:
-            mesh = await self._anatomy_mesh()
-            if mesh is not None and not writer.is_closing():
-                writer.write(mesh)
-                self.counters["sent"] += 1
+            for mesh in (await self._anatomy_mesh(), await self._instrument_polydata()):
+                if mesh is not None and not writer.is_closing():
+                    writer.write(mesh)
+                    self.counters["sent"] += 1
             while True:
                 data = await reader.read(65536)
                 if not data:
@@ -337,6 +347,16 @@ class SlicerService(Service):
         key = anatomy if isinstance(anatomy, str) else id(anatomy)
         return await self._mesh.get(ctx, key, anatomy_polydata, anatomy, stamp)
 
+    async def _instrument_polydata(self) -> bytes | None:
+        """Navigation's instrument as POLYDATA, packed once in the worker pool (None: none)."""
+        ctx = self._ctx
+        assert ctx is not None
+        inst = instrument_for(ctx)
+        if inst is None:
+            return None
+        stamp = self._unix(ctx.clock())
+        return await self._instrument_mesh.get(ctx, id(inst), instrument_polydata, inst, stamp)
+
 
 def anatomy_polydata(anatomy: Any, unix_time: float) -> bytes:
     """Worker job: an anatomy mesh (a built-in's name, or a loaded ``Mesh``) as one OpenIGTLink
@@ -344,4 +364,14 @@ def anatomy_polydata(anatomy: Any, unix_time: float) -> bytes:
     from server.navigation.loaders import load_builtin
 
     mesh = load_builtin(anatomy) if isinstance(anatomy, str) else anatomy
-    return polydata_message("Anatomy", mesh.vertices, mesh.faces, unix_time)
+    return polydata_message(ANATOMY_NAME, mesh.vertices, mesh.faces, unix_time)
+
+
+def instrument_polydata(instrument: Any, unix_time: float) -> bytes:
+    """Worker job: the instrument's display mesh (navigation's ``Figure8Coil`` or
+    ``DrillInjector``) as one POLYDATA message, in its TCP frame ``tool_tcp`` (mm): under the
+    ``ToolTcpToImage`` transform it sits where the robot holds it, in image coordinates."""
+    from server.navigation.instruments import instrument_mesh
+
+    mesh = instrument_mesh(instrument)
+    return polydata_message(INSTRUMENT_NAME, mesh.vertices, mesh.faces, unix_time)
