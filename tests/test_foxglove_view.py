@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
+import itertools
 import json
 import socket
 import struct
@@ -33,6 +34,7 @@ from pydantic import ValidationError
 
 from server import transforms as tf
 from server.frames import FrameGraph
+from server.navigation.instruments import DrillInjector, Figure8Coil, instrument_mesh
 from server.navigation.loaders import load_builtin
 from server.services.foxglove import (
     LAYOUT_FILE,
@@ -41,14 +43,17 @@ from server.services.foxglove import (
     FoxgloveService,
     QuatCache,
     SceneInputError,
+    TcpTrace,
     capsules_entity,
     frame_transforms,
+    instrument_scene,
     layout_json,
     line_entity,
     ray_entity,
     served_urdf,
     target_entity,
 )
+from tests import robot_rig as rig
 from tests.conftest import MakeDaemon
 from tests.robot_rig import SIMULATED
 from tests.waiting import until
@@ -201,6 +206,19 @@ def test_a_hook_refuses_what_it_cannot_draw(make: Any, why: str) -> None:
         make()
 
 
+def test_a_tcp_trace_refuses_bad_bounds_and_positions() -> None:
+    with pytest.raises(ValueError, match="at least 2"):
+        TcpTrace(max_points=1)
+    with pytest.raises(ValueError, match="min_step_m"):
+        TcpTrace(min_step_m=-0.001)
+    tr = TcpTrace("p")
+    tr.add([0.1, 0.2, 0.3])
+    for bad, why in (([np.nan, 0, 0], "not finite"), ([0, 0], "3 coordinates")):
+        with pytest.raises(SceneInputError, match=why):
+            tr.add(bad)
+    assert len(tr) == 1 and tr.version == 1  # nothing changed
+
+
 # -- synthetic ground truth ----------------------------------------------------------------------
 def _decode(msg: Any) -> Any:
     """A message built with the SDK, decoded from its bytes with the advertised schema."""
@@ -309,6 +327,75 @@ def test_capsules_and_the_target_are_placed_where_asked() -> None:
     Ta = tf.from_pos_quat([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
     assert np.allclose(Ta[:3, 0], target[:3, 2], atol=1e-12)  # the arrow (+x) along target z
     assert np.allclose(Ta[:3, 3], target[:3, 3], atol=1e-12)
+
+
+def _scene_class() -> Any:
+    from foxglove.messages import SceneUpdate
+
+    schema = SceneUpdate.get_schema()
+    return decoder(
+        {
+            "encoding": "protobuf",
+            "schemaEncoding": "protobuf",
+            "schemaName": schema.name,
+            "schema": base64.b64encode(schema.data).decode(),
+        }
+    )
+
+
+def _pose_of(pose: Any) -> np.ndarray:
+    p, q = pose.position, pose.orientation
+    return tf.from_pos_quat([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+
+
+def _transform_of(t: Any) -> np.ndarray:
+    r, q = t.translation, t.rotation
+    return tf.from_pos_quat([r.x, r.y, r.z], [q.x, q.y, q.z, q.w])
+
+
+def _vertices(tri: Any) -> np.ndarray:
+    return np.array([[p.x, p.y, p.z] for p in tri.points])
+
+
+@pytest.mark.parametrize(
+    "instrument",
+    [
+        Figure8Coil(T_flange_tcp=tf.translation(0.01, 0.0, 0.12) @ tf.rot_axis((0, 0, 1), 0.3)),
+        DrillInjector(),
+    ],
+)
+def test_the_instrument_is_drawn_on_the_flange_and_translucent_at_the_target(
+    instrument: Any,
+) -> None:
+    cls = _scene_class()
+    mounted, preview = (cls.FromString(b).entities[0] for b in instrument_scene(instrument, 0.0))
+    mesh = instrument_mesh(instrument)
+    assert (mounted.id, mounted.frame_id) == ("instrument", "flange")
+    assert (preview.id, preview.frame_id) == ("instrument_preview", "instrument_target")
+    for ent, T in ((mounted, instrument.T_flange_tcp), (preview, np.eye(4))):
+        assert ent.frame_locked  # follows its frame on /tf (the flange moves; so does a target)
+        (tri,) = ent.triangles
+        assert np.allclose(_pose_of(tri.pose), T, atol=1e-12)
+        assert np.allclose(_vertices(tri), mesh.vertices, atol=1e-12)  # metres, in tool_tcp
+        assert list(tri.indices) == mesh.faces.reshape(-1).tolist()
+        assert [(m.key, m.value) for m in ent.metadata] == [("instrument", instrument.name)]
+    assert mounted.triangles[0].color.a == 1.0 and 0.0 < preview.triangles[0].color.a < 0.5
+    if isinstance(instrument, Figure8Coil):  # the coil's 2 x 45 mm wings, 90 mm apart
+        assert np.ptp(_vertices(preview.triangles[0])[:, 0]) == pytest.approx(0.18, abs=1e-9)
+
+
+def test_a_tcp_trace_keeps_the_whole_path_within_its_bound() -> None:
+    tr = TcpTrace("plan", max_points=10, min_step_m=0.001)
+    assert tr.add([0.0, 0.0, 0.0]) and len(tr) == 1
+    assert not tr.add([0.0005, 0.0, 0.0])  # within a millimetre of the last: at rest, dropped
+    line = np.column_stack([np.linspace(0.0, 1.0, 101), np.zeros(101), np.zeros(101)])
+    for p in line[1:]:
+        assert tr.add(p)
+        assert 2 <= len(tr) <= 10
+    pts = tr.points
+    assert np.allclose(pts[0], line[0]) and np.allclose(pts[-1], line[-1])  # ends kept
+    assert np.all(np.diff(pts[:, 0]) > 0)  # in order, thinned, never reshuffled
+    assert tr.version == 101 and "plan open points=" in repr(tr)
 
 
 def test_the_saved_layout_is_the_generated_one() -> None:
@@ -545,3 +632,171 @@ async def test_the_target_and_the_clicker_ray_follow_navigation(make_daemon: Mak
         pos = tg.spheres[0].pose.position
         assert tg.frame_id == "MRI"
         assert np.allclose([pos.x, pos.y, pos.z], T[:3, 3], atol=1e-9)
+
+
+def _has(name: str) -> Any:
+    def has(m: Any) -> bool:
+        return any(e.id == name for e in m.entities)
+
+    return has
+
+
+def _entity(up: Any, name: str) -> Any:
+    (ent,) = [e for e in up.entities if e.id == name]
+    return ent
+
+
+async def test_the_instrument_rides_the_flange_and_its_preview_sits_at_the_target(
+    make_daemon: MakeDaemon,
+) -> None:
+    d = await make_daemon(**FOXGLOVE, **{"services.foxglove.anatomy": "none"})
+    fox = _service(d)
+    nav: Any = d.services["navigation"]
+    coil = nav.instrument
+    await until(lambda: nav.status().state == "ready", 30.0, "the anatomy")
+    async with WsClient.connect(fox.port) as c:
+        await c.wait_channels("/scene", "/tf")
+        await c.subscribe("/scene")
+        await c.subscribe("/tf")
+        up = await c.message("/scene", timeout=60.0, where=_has("instrument"))
+        ent = _entity(up, "instrument")
+        assert ent.frame_id == "flange" and ent.frame_locked
+        (tri,) = ent.triangles
+        mesh = instrument_mesh(coil)
+        assert len(tri.points) == len(mesh.vertices) and len(tri.indices) == 3 * len(mesh.faces)
+        assert np.allclose(_pose_of(tri.pose), coil.T_flange_tcp, atol=1e-12)
+        # the mount is in the frame graph too: /tf carries flange <- tool_tcp
+        msg = await c.message(
+            "/tf", where=lambda m: any(t.child_frame_id == "tool_tcp" for t in m.transforms)
+        )
+        (t,) = [t for t in msg.transforms if t.child_frame_id == "tool_tcp"]
+        assert t.parent_frame_id == "flange"
+        assert np.allclose(_transform_of(t), coil.T_flange_tcp, atol=1e-12)
+        # no target, no preview; a target set over the protocol brings it, in the target's
+        # frame, which /tf carries where navigation put it
+        assert "instrument_preview" not in fox._entities
+        from clients.unity_stub.client import StubClient
+
+        async with StubClient(port=d.port, name="op", role="operator") as op:
+            await op.request({"type": "set_target", "name": "M1_hand_left"})
+            up = await c.message("/scene", timeout=20.0, where=_has("instrument_preview"))
+            pv = _entity(up, "instrument_preview")
+            assert pv.frame_id == "instrument_target" and pv.frame_locked
+            assert 0.0 < pv.triangles[0].color.a < 1.0 and len(pv.triangles[0].points) == len(
+                mesh.vertices
+            )
+            msg = await c.message(
+                "/tf",
+                where=lambda m: any(t.child_frame_id == "instrument_target" for t in m.transforms),
+            )
+            (t,) = [t for t in msg.transforms if t.child_frame_id == "instrument_target"]
+            T = d.frames.get("MRI", "instrument_target").T
+            assert t.parent_frame_id == "MRI" and np.allclose(_transform_of(t), T, atol=1e-9)
+            await op.request({"type": "clear_target"})
+            await c.message(
+                "/scene", where=lambda m: any(x.id == "instrument_preview" for x in m.deletions)
+            )
+        # a later subscriber gets the instrument again
+        async with WsClient.connect(fox.port) as late:
+            await late.wait_channels("/scene")
+            await late.subscribe("/scene")
+            up = await late.message("/scene", timeout=20.0, where=_has("instrument"))
+            assert _entity(up, "instrument").frame_id == "flange"
+    assert fox.counters["errors"] == 0
+
+
+def _polyline_distance(p: np.ndarray, line: np.ndarray) -> float:
+    """The distance from point ``p`` to the polyline through ``line`` (N, 3)."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(
+        np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18), 0, 1
+    )
+    return float(np.min(np.linalg.norm(a + t[:, None] * ab - p, axis=1)))
+
+
+async def _drawn_paths(c: WsClient, follow: asyncio.Task[Any]) -> list[np.ndarray]:
+    """Each ``tcp_path`` drawing received while ``follow`` runs, and after it until a second
+    passes without one (the trace's last sample, taken as the plan ended, may be on its way)."""
+    paths: list[np.ndarray] = []
+    quiet = False
+    while not follow.done() or not quiet:
+        try:
+            up = await c.message("/scene", timeout=1.0, where=_has("tcp_path"))
+        except TimeoutError:
+            quiet = follow.done()
+            continue
+        ent = _entity(up, "tcp_path")
+        assert ent.frame_id == "robot_base"
+        assert (round(ent.lines[0].color.r, 3), round(ent.lines[0].color.g, 3)) == (1.0, 0.5)
+        paths.append(np.array([[p.x, p.y, p.z] for p in ent.lines[0].points]))
+    return paths
+
+
+def _planned_tcp(preview: dict[str, Any], T_mount: np.ndarray) -> np.ndarray:
+    """The preview's waypoints through the robot's kinematics and the instrument's mount."""
+    from devices.iiwa.model import forward_kinematics
+
+    return np.array([(forward_kinematics(w["q"]) @ T_mount)[:3, 3] for w in preview["waypoints"]])
+
+
+def _check_growing(paths: list[np.ndarray]) -> None:
+    """Each drawing is the one before plus new points (or the same again: the entities are
+    sent again when a subscriber's scene is complete)."""
+    assert len({len(p) for p in paths}) >= 5, f"only {len(paths)} drawings of the path"
+    for before, after in itertools.pairwise(paths):
+        assert len(after) >= len(before)
+        assert np.array_equal(after[: len(before)], before)
+
+
+def _check_on_plan(path: np.ndarray, planned: np.ndarray) -> None:
+    """Each point on the planned TCP path: the simulated robot lags its commands along the
+    path, not across it (measured: 0.03 mm off the polyline through the waypoints)."""
+    worst = max(_polyline_distance(p, planned) for p in path)
+    assert worst < 5e-4, f"the executed path strays {worst * 1e3:.2f} mm from the plan"
+    assert np.linalg.norm(path[0] - planned[0]) < 5e-4
+
+
+@pytest.mark.timeout(150)
+async def test_the_executed_tcp_path_grows_while_a_move_runs(tmp_path: Path) -> None:
+    from clients.unity_stub import motion
+    from devices.iiwa.model import forward_kinematics
+
+    cfg = {**FOXGLOVE, "services.foxglove.anatomy": "none"}
+    async with rig.simulated_daemon(tmp_path, **cfg) as d, rig.operator(d.port) as op:
+        fox = _service(d)
+        T_mount = d.services["navigation"].instrument.T_flange_tcp  # type: ignore[attr-defined]
+        world: Any = d.world
+        async with WsClient.connect(fox.port) as c:
+            await c.wait_channels("/scene")
+            await c.subscribe("/scene")
+            await until(lambda: "/scene" in {t for _, t in fox._subs}, 5.0, "the subscription")
+            preview = await motion.move_to(op, named="park")
+            await op.subscribe("execution")
+            await motion.confirm(op, preview)
+            follow = asyncio.create_task(motion.follow(op, preview["plan_id"], timeout=60.0))
+            paths = await _drawn_paths(c, follow)
+            assert follow.result()["state"] == "done"
+            q_end = await rig.at_rest(lambda: np.asarray(world.joint_positions()))
+            # it grew while the robot moved, along the plan, and ends where the robot stopped
+            _check_growing(paths)
+            _check_on_plan(paths[-1], _planned_tcp(preview, T_mount))
+            goal = (forward_kinematics(q_end) @ T_mount)[:3, 3]
+            assert np.linalg.norm(paths[-1][-1] - goal) < 1e-3
+            # it stays drawn after the move (a new subscriber gets it too) ...
+            assert "tcp_path" in fox._entities
+            # ... until a new plan is previewed: that plan's path is not this one
+            back = await motion.move_to(op, joints=[0.0, 0.5, 0.0, -1.2, 0.0, 0.9, 0.0])
+            await c.message(
+                "/scene", timeout=20.0, where=lambda m: any(x.id == "tcp_path" for x in m.deletions)
+            )
+            assert "tcp_path" not in fox._entities
+            # executing it draws its own path, from where the first one ended
+            await motion.confirm(op, back)
+            follow = asyncio.create_task(motion.follow(op, back["plan_id"], timeout=60.0))
+            again = await _drawn_paths(c, follow)
+            assert follow.result()["state"] == "done"
+            _check_growing(again)
+            _check_on_plan(again[-1], _planned_tcp(back, T_mount))
+            assert np.linalg.norm(again[-1][0] - goal) < 1e-3
+        assert fox.counters["errors"] == 0

@@ -59,6 +59,7 @@ from foxglove.messages import (
     FrameTransforms,
     JointState,
     JointStates,
+    KeyValuePair,
     LinePrimitive,
     LinePrimitiveLineType,
     Log,
@@ -90,6 +91,7 @@ from server.events import (
     FriStalled,
     MarkerLost,
 )
+from server.execution import PlanState
 from server.frames import Edge
 from server.services.base import (
     AnatomyChoice,
@@ -99,6 +101,7 @@ from server.services.base import (
     ServiceContext,
     ServiceStatus,
     anatomy_for,
+    instrument_for,
 )
 
 URDF_FILE = (
@@ -109,6 +112,17 @@ LINK_PREFIX = "iiwa_"
 ROBOT_ROOT = "robot_base"  # the frame-graph frame of the URDF's root link (link_0)
 ANATOMY_ENTITY = "anatomy"
 ANATOMY_COLOR = (0.93, 0.80, 0.69, 1.0)
+FLANGE_FRAME = "flange"  # the frame graph's flange (robot_base <- flange: measured joints' FK)
+TARGET_FRAME = "instrument_target"  # the TCP's goal (MRI <- instrument_target, navigation's)
+INSTRUMENT_ENTITY = "instrument"  # the mounted instrument, in FLANGE_FRAME
+INSTRUMENT_PREVIEW_ENTITY = "instrument_preview"  # where it will be, in TARGET_FRAME
+INSTRUMENT_COLOR = (0.55, 0.60, 0.68, 1.0)
+PREVIEW_COLOR = (0.2, 0.9, 1.0, 0.35)  # translucent: the anatomy shows through
+TRAJECTORY_COLOR = (0.0, 1.0, 0.0, 1.0)  # planned (green)
+TCP_PATH_COLOR = (1.0, 0.5, 0.0, 1.0)  # executed (orange)
+TCP_PATH_HZ = 10.0  # executed-path samples (and redraws) at most this often
+TCP_PATH_MAX = 500  # points kept, a full trace thinned (drawing 500 costs about 0.6 ms)
+TCP_PATH_STEP_M = 0.0005  # a sample closer than this to the last one is not kept
 WARNING_EVENTS = (
     MarkerLost,
     ClickerLost,
@@ -371,6 +385,7 @@ def target_entity(T_frame_target: ArrayLike, frame: str, unix_s: float) -> Scene
         timestamp=stamp_of(unix_s),
         frame_id=frame,
         id="target",
+        frame_locked=True,
         spheres=[
             SpherePrimitive(pose=_pose(T), size=Vector3(x=0.006, y=0.006, z=0.006), color=red)
         ],
@@ -401,9 +416,111 @@ def anatomy_scene(anatomy: Any, unix_s: float) -> bytes:
         color=_color(ANATOMY_COLOR),
     )
     entity = SceneEntity(
-        timestamp=stamp_of(unix_s), frame_id=mesh.frame, id=ANATOMY_ENTITY, triangles=[prim]
+        timestamp=stamp_of(unix_s),
+        frame_id=mesh.frame,
+        id=ANATOMY_ENTITY,
+        frame_locked=True,  # follows MRI as the head marker moves, not where it was at packing
+        triangles=[prim],
     )
     return SceneUpdate(entities=[entity]).encode()
+
+
+def _triangles(
+    vertices: NDArray[np.float64], faces: NDArray[Any], T: NDArray[np.float64], rgba: Any
+) -> TriangleListPrimitive:
+    return TriangleListPrimitive(
+        pose=_pose(T),
+        points=[Point3(x=x, y=y, z=z) for x, y, z in vertices.tolist()],
+        indices=np.asarray(faces).reshape(-1).tolist(),
+        color=_color(rgba),
+    )
+
+
+def instrument_scene(instrument: Any, unix_s: float) -> tuple[bytes, bytes]:
+    """Worker job: the instrument's display mesh (navigation's ``Figure8Coil`` or
+    ``DrillInjector``) as two encoded ``SceneUpdate`` messages, both frame-locked (each follows
+    its frame on ``/tf``): entity ``instrument`` in the flange frame, placed by the mount
+    ``T_flange_tcp``, so it rides on the robot; and the translucent entity
+    ``instrument_preview`` in ``instrument_target``, where the instrument will be placed."""
+    from server.navigation.instruments import instrument_mesh
+
+    mesh = instrument_mesh(instrument)
+    v, f = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces)
+    meta = [KeyValuePair(key="instrument", value=str(instrument.name))]
+    T_mount = np.asarray(instrument.T_flange_tcp, dtype=np.float64)
+    mounted = SceneEntity(
+        timestamp=stamp_of(unix_s),
+        frame_id=FLANGE_FRAME,
+        id=INSTRUMENT_ENTITY,
+        frame_locked=True,
+        metadata=meta,
+        triangles=[_triangles(v, f, T_mount, INSTRUMENT_COLOR)],
+    )
+    preview = SceneEntity(
+        timestamp=stamp_of(unix_s),
+        frame_id=TARGET_FRAME,
+        id=INSTRUMENT_PREVIEW_ENTITY,
+        frame_locked=True,
+        metadata=meta,
+        triangles=[_triangles(v, f, np.eye(4), PREVIEW_COLOR)],
+    )
+    return SceneUpdate(entities=[mounted]).encode(), SceneUpdate(entities=[preview]).encode()
+
+
+class TcpTrace:
+    """The TCP positions one execution went through (robot_base, metres), bounded: a sample
+    within ``min_step_m`` of the last kept one is dropped (the robot at rest adds nothing), and
+    a trace of ``max_points`` is thinned to every other point, first and newest kept (the whole
+    path stays, at half the resolution). ``version`` counts the changes."""
+
+    def __init__(
+        self,
+        plan_id: str | None = None,
+        max_points: int = TCP_PATH_MAX,
+        min_step_m: float = TCP_PATH_STEP_M,
+    ) -> None:
+        if max_points < 2:
+            raise ValueError(f"a trace keeps at least 2 points, not {max_points}")
+        if not (math.isfinite(min_step_m) and min_step_m >= 0.0):
+            raise ValueError(f"min_step_m must be a finite distance >= 0, got {min_step_m}")
+        self.plan_id = plan_id
+        self.max_points = max_points
+        self.min_step_m = min_step_m
+        self.version = 0
+        self.closed = False  # the execution ended: its last position is in
+        self._buf = np.empty((max_points + 1, 3), dtype=np.float64)
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __repr__(self) -> str:
+        state = "closed" if self.closed else "open"
+        return f"<TcpTrace {self.plan_id} {state} points={self._n} v{self.version}>"
+
+    @property
+    def points(self) -> NDArray[np.float64]:
+        """A copy of the kept positions, (N, 3)."""
+        return self._buf[: self._n].copy()
+
+    def add(self, p: ArrayLike) -> bool:
+        """Append position ``p`` (3,); True if the trace changed."""
+        a = np.asarray(p, dtype=np.float64)
+        if a.shape != (3,):
+            raise SceneInputError(f"TCP position: expected 3 coordinates, got shape {a.shape}")
+        q = _points(a.reshape(1, 3), "TCP position")[0]
+        n = self._n
+        if n and float(np.linalg.norm(q - self._buf[n - 1])) <= self.min_step_m:
+            return False
+        self._buf[n] = q
+        n += 1
+        if n > self.max_points:  # thin: every other point, the newest kept
+            kept = np.concatenate([self._buf[: n - 1 : 2], self._buf[n - 1 : n]])
+            n = len(kept)
+            self._buf[:n] = kept
+        self._n = n
+        self.version += 1
+        return True
 
 
 # -- the service ---------------------------------------------------------------------------------
@@ -443,6 +560,13 @@ class FoxgloveService(Service):
         self._subs: set[tuple[int, str]] = set()
         self._entities: dict[str, bytes] = {}  # hook entities, re-sent to new /scene subscribers
         self._mesh: PoolOnce[bytes] = PoolOnce("the Foxglove anatomy mesh")
+        self._instrument_mesh: PoolOnce[tuple[bytes, bytes]] = PoolOnce(
+            "the Foxglove instrument mesh"
+        )
+        self._instrument: tuple[int, tuple[bytes, bytes]] | None = None  # key, (mounted, preview)
+        self._trace = TcpTrace()  # the executed TCP path of the latest execution
+        self._trace_at = -math.inf
+        self._trace_latest: str | None = None  # the newest preview when the trace closed
         self._scene_tasks: set[asyncio.Task[None]] = set()
         self._tasks: list[asyncio.Task[None]] = []
         self._unsubscribe: Callable[[], None] | None = None
@@ -508,6 +632,7 @@ class FoxgloveService(Service):
         self._tasks = []
         self._scene_tasks.clear()
         await self._mesh.cancel()
+        await self._instrument_mesh.cancel()
         if self._server is not None:
             server, self._server = self._server, None
             await asyncio.to_thread(server.stop)
@@ -588,6 +713,7 @@ class FoxgloveService(Service):
                     joint_states(snap.q, snap.torque, self._unix(st.stamp)), log_time=log_time
                 )
                 self.counters["joint_states"] += 1
+        self.trace_tcp(now)
         if self._scene is not None and self._scene.has_sinks():
             self.follow_pipelines()
         self.counters["ticks"] += 1
@@ -656,13 +782,16 @@ class FoxgloveService(Service):
     # -- /scene --------------------------------------------------------------------------------
     async def _send_scene(self) -> None:
         """To a new ``/scene`` subscriber (the SDK cannot address one client, so to all): the
-        anatomy, then the hook entities' latest state."""
+        anatomy, then the hook entities' latest state. The instrument's entities, packed here the
+        first time, are drawn by the next tick (:meth:`follow_pipelines`) and sent again from
+        the hook entities to later subscribers."""
         assert self._scene is not None
         mesh = await self._anatomy()
         if mesh is not None:
             # a 9 MB copy into the SDK's queues: off the loop
             await asyncio.to_thread(self._scene.log, mesh, log_time=time.time_ns())
             self.counters["scene"] += 1
+        await self._pack_instrument()
         for data in list(self._entities.values()):
             self._scene.log(data, log_time=time.time_ns())
             self.counters["scene"] += 1
@@ -676,19 +805,88 @@ class FoxgloveService(Service):
         key = anatomy if isinstance(anatomy, str) else id(anatomy)
         return await self._mesh.get(ctx, key, anatomy_scene, anatomy, self._unix(ctx.clock()))
 
-    def follow_pipelines(self) -> None:
-        """Draw what the pipelines hold now, each entity only when its state changed: the
-        instrument target (``MRI <- instrument_target``), the clicker's probe ray (navigation),
-        the latest placement preview's TCP path (planning), the operator's shapes in ``W``
-        (avatar: the body, or the conservative volume when the headset is stale)."""
+    async def _pack_instrument(self) -> None:
+        """The instrument's two entities, packed once in the worker pool (navigation's
+        instrument; none without navigation)."""
         ctx = self._ctx
         assert ctx is not None
-        e = ctx.frames.edge("MRI", "instrument_target")
+        inst = instrument_for(ctx)
+        if inst is None:
+            return
+        key = id(inst)
+        packed = await self._instrument_mesh.get(
+            ctx, key, instrument_scene, inst, self._unix(ctx.clock())
+        )
+        if packed is not None:
+            self._instrument = (key, packed)
+
+    def trace_tcp(self, now: float) -> None:
+        """Follow the execution service: while a plan executes, the TCP's position (the
+        measured flange, ``robot_base <- flange``, which the iiwa adapter computes by forward
+        kinematics of the measured joints, times the instrument's ``T_flange_tcp``) joins the
+        trace at most ``TCP_PATH_HZ`` times a second; once more when the plan has ended. The
+        trace stays drawn until a newer plan is previewed (it is cleared) or executes (a new
+        trace starts)."""
+        ctx = self._ctx
+        assert ctx is not None
+        execution: Any = ctx.service("execution")
+        lifecycle = getattr(execution, "lifecycle", None)
+        active: Any = getattr(lifecycle, "active", None)
+        latest: str | None = getattr(lifecycle, "latest", None)
+        running = active is not None and active.state == PlanState.EXECUTING
+        tr = self._trace
+        if running and active.plan_id != tr.plan_id:
+            tr = self._trace = TcpTrace(active.plan_id)
+        elif not running:
+            if tr.closed and latest != self._trace_latest:
+                self._trace = TcpTrace()  # a newer plan: the old path is not its path
+                return
+            if tr.plan_id is None or tr.closed:
+                return
+            tr.closed = True  # ended: one last sample, where the robot stopped
+            self._trace_latest = latest
+        elif now - self._trace_at < 1.0 / TCP_PATH_HZ:
+            return
+        self._trace_at = now
+        e = ctx.frames.edge("robot_base", FLANGE_FRAME)
+        if e is None:
+            return
+        inst = instrument_for(ctx)
+        T_mount = np.eye(4) if inst is None else np.asarray(inst.T_flange_tcp)
+        tr.add((e.T @ T_mount)[:3, 3])
+
+    def follow_pipelines(self) -> None:
+        """Draw what the pipelines hold now, each entity only when its state changed: the
+        instrument on the flange (once packed) and its translucent preview while a target
+        exists, the instrument target (``MRI <- instrument_target``), the clicker's probe ray
+        (navigation), the latest placement preview's TCP path (planning), the TCP path the
+        latest execution followed (:meth:`trace_tcp`), the operator's shapes in ``W`` (avatar:
+        the body, or the conservative volume when the headset is stale)."""
+        ctx = self._ctx
+        assert ctx is not None
+        e = ctx.frames.edge("MRI", TARGET_FRAME)
         if e is None:
             self._follow("target", None, lambda: None)
         else:
             T = np.asarray(e.T)
             self._follow("target", T.tobytes(), lambda: self.show_target(T, "MRI"))
+        if self._instrument is not None:
+            key, (mounted, preview) = self._instrument
+            self._follow(
+                INSTRUMENT_ENTITY, key, lambda: self._show_encoded(INSTRUMENT_ENTITY, mounted)
+            )
+            # the preview's frame is the target's: it moves with it on /tf, drawn once per key
+            self._follow(
+                INSTRUMENT_PREVIEW_ENTITY,
+                None if e is None else key,
+                lambda: self._show_encoded(INSTRUMENT_PREVIEW_ENTITY, preview),
+            )
+        tr = self._trace
+        if len(tr) >= 2:
+            pts = tr.points
+            self._follow("tcp_path", (tr.plan_id, tr.version), lambda: self.show_tcp_path(pts))
+        else:
+            self._follow("tcp_path", None, lambda: None)
         nav: Any = ctx.service("navigation")
         ray = nav.probe_ray() if nav is not None and hasattr(nav, "probe_ray") else None
         if ray is not None:
@@ -725,8 +923,10 @@ class FoxgloveService(Service):
             draw()
 
     def _show(self, entity_id: str, entity: SceneEntity) -> None:
+        self._show_encoded(entity_id, SceneUpdate(entities=[entity]).encode())
+
+    def _show_encoded(self, entity_id: str, data: bytes) -> None:
         assert self._scene is not None
-        data = SceneUpdate(entities=[entity]).encode()
         self._entities[entity_id] = data
         self._scene.log(data, log_time=time.time_ns())
         self.counters["scene"] += 1
@@ -735,14 +935,13 @@ class FoxgloveService(Service):
         """Hook (planning): the planned trajectory's TCP positions (N, 3) in ``frame``, metres,
         as a green line (entity ``trajectory``)."""
         unix_s = self._unix(self._now())
-        self._show("trajectory", line_entity("trajectory", points, frame, unix_s, (0, 1, 0, 1)))
+        self._show("trajectory", line_entity("trajectory", points, frame, unix_s, TRAJECTORY_COLOR))
 
     def show_tcp_path(self, points: ArrayLike, frame: str = "robot_base") -> None:
-        """Hook (execution): the path the TCP has followed (N, 3), metres (entity ``tcp_path``)."""
-        rgba = (1.0, 0.5, 0.0, 1.0)
-        self._show(
-            "tcp_path", line_entity("tcp_path", points, frame, self._unix(self._now()), rgba)
-        )
+        """Hook (execution): the path the TCP has followed (N, 3), metres, as an orange line
+        (entity ``tcp_path``); the view draws the latest execution's by itself."""
+        unix_s = self._unix(self._now())
+        self._show("tcp_path", line_entity("tcp_path", points, frame, unix_s, TCP_PATH_COLOR))
 
     def show_capsules(
         self, capsules: Sequence[tuple[ArrayLike, ArrayLike, float]], frame: str = "N"
