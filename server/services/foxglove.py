@@ -121,7 +121,7 @@ PREVIEW_COLOR = (0.2, 0.9, 1.0, 0.35)  # translucent: the anatomy shows through
 TRAJECTORY_COLOR = (0.0, 1.0, 0.0, 1.0)  # planned (green)
 TCP_PATH_COLOR = (1.0, 0.5, 0.0, 1.0)  # executed (orange)
 TCP_PATH_HZ = 10.0  # executed-path samples (and redraws) at most this often
-TCP_PATH_MAX = 500  # points kept, a full trace thinned (drawing 500 costs about 0.6 ms)
+TCP_PATH_MAX = 500  # points kept, a full trace thinned (drawing 500 costs about 0.3 ms)
 TCP_PATH_STEP_M = 0.0005  # a sample closer than this to the last one is not kept
 WARNING_EVENTS = (
     MarkerLost,
