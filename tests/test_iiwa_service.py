@@ -168,14 +168,27 @@ async def _active(svc: IiwaService) -> np.ndarray:
     return st.commanded_q
 
 
-def _assert_within_limits(log: list[tuple[float, np.ndarray]], dt: float) -> None:
+def _record_commands(sim: Any) -> None:
+    """From now on, every accepted command and its cycle count (both lists reset at once, under
+    the simulator's lock, so they stay aligned)."""
+    sim.command_cycles = []
+    sim.command_log = []
+
+
+def _assert_within_limits(
+    log: list[tuple[float, np.ndarray]], dt: float, cycles: list[int] | None = None
+) -> None:
+    """Velocities and accelerations of the accepted commands within the margined limits; with
+    ``cycles`` (the controller's count of monitoring cycles between two accepted commands), a
+    step across a lost reply spans its real time, as the robot sees it, not one period."""
     from devices.iiwa.limits import JointLimits
 
     lim = JointLimits.iiwa7().with_margins(0.02, 0.9, 0.9)
     q = np.array([c for _, c in log])
-    v = np.diff(q, axis=0) / dt
+    steps = np.full(len(q) - 1, dt) if cycles is None else dt * np.asarray(cycles[1 : len(q)])
+    v = np.diff(q, axis=0) / steps[:, None]
     assert np.all(np.abs(v) <= lim.qd_max * (1 + 1e-6)), np.max(np.abs(v) / lim.qd_max)
-    a = np.diff(v, axis=0) / dt
+    a = np.diff(v, axis=0) / (0.5 * (steps[1:] + steps[:-1]))[:, None]
     assert np.all(np.abs(a) <= lim.qdd_max * (1 + 1e-4) + 1e-6), np.max(np.abs(a) / lim.qdd_max)
 
 
@@ -190,7 +203,7 @@ async def test_no_beats_without_authorisation_the_follower_brakes_within_limits(
     sim = svc.sim_server.sim
     await svc.execute(JointTrajectory.min_jerk(q, q + 0.6, 3.0))
     await asyncio.sleep(0.6)  # moving
-    sim.command_log = []
+    svc.sim_server.call(_record_commands)
     allowed[0] = False  # the supervisor withdraws: no more beats
     deadline = time.monotonic() + 10
     while (st := svc.proc.state()) is not None and st.follower.value != "fault":
@@ -198,9 +211,9 @@ async def test_no_beats_without_authorisation_the_follower_brakes_within_limits(
         await asyncio.sleep(0.02)
     assert st is not None and st.progress < 3.0
     await asyncio.sleep(0.3)
-    log = list(sim.command_log)
-    assert len(log) > 50
-    _assert_within_limits(log, 0.005)
+    log, cycles = list(sim.command_log), list(sim.command_cycles)
+    assert len(log) > 50 and len(cycles) == len(log)
+    _assert_within_limits(log, 0.005, cycles)
     np.testing.assert_allclose(log[-1][1], log[-2][1], atol=1e-9)  # at rest
     assert sim.stats.safety_stops == 0
 
@@ -246,14 +259,15 @@ async def test_shutdown_brakes_to_rest_before_the_fri_process_ends(tmp_path: Pat
         sim = svc.sim_server.sim
         await svc.execute(JointTrajectory.min_jerk(q, q + 0.8, 3.0))
         await asyncio.sleep(1.0)  # mid-motion, near peak speed
-        sim.command_log = []
+        svc.sim_server.call(_record_commands)
     finally:
         await d.stop()
-    log = list(sim.command_log)
+    log, cycles = list(sim.command_log), list(sim.command_cycles)
+    assert len(cycles) == len(log)
     q_log = np.array([c for _, c in log])
-    v = np.diff(q_log, axis=0) / 0.005
+    v = np.diff(q_log, axis=0) / (0.005 * np.asarray(cycles[1:]))[:, None]
     assert np.max(np.abs(v[:5])) > 0.1  # it was moving when the daemon stopped
-    _assert_within_limits(log, 0.005)
+    _assert_within_limits(log, 0.005, cycles)
     # at rest before the FRI process ended: the last command repeats the one before, and the
     # brake's tail is slow (one acceleration step of the guard is under 0.07 rad/s at 5 ms)
     assert np.max(np.abs(v[-1])) < 1e-9 and np.max(np.abs(v[-3:])) < 0.07

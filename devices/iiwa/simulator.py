@@ -193,6 +193,9 @@ class ControllerSim:
         self.command_log: list[tuple[float, Array]] | None = None  # set to [] to record
         """(time, jointPosition) of every command accepted in COMMANDING_ACTIVE, if a list."""
         self.reflected_log: list[int] | None = None  # set to [] to record reflected counters
+        self.command_cycles: list[int] | None = None  # set to [] with command_log
+        """Beside each ``command_log`` entry: the monitoring cycles since the previous accepted
+        command (1, or more when replies were lost: the robot's own spacing of the two)."""
 
     def __repr__(self) -> str:
         return (
@@ -481,6 +484,10 @@ class ControllerSim:
             self._safety_stop(violation)
             self._reject("limit_violation", violation)
             return None
+        if self.command_cycles is not None:
+            self.command_cycles.append(
+                max(1, (cmd.reflected_sequence_counter - self._prev_seq) & 0xFFFFFFFF)
+            )
         self.target = cmd.joint_position.copy()
         self._prev_accepted = self.target.copy()
         self._prev_seq = cmd.reflected_sequence_counter
