@@ -198,6 +198,31 @@ ExecutionState = Literal[
 ]
 
 
+CorrectionState = Literal[
+    "measuring", "correcting", "on_target", "residual", "out_of_bounds", "unavailable", "failed"
+]
+
+
+class CorrectionMeasurement(WireModel):
+    """One tracker measurement of the instrument against its goal."""
+
+    step: Int = Field(ge=0, description="correction moves made before it (0: the placement's)")
+    translation_mm: Float = Field(ge=0.0)
+    rotation_deg: Float = Field(ge=0.0)
+
+
+class CorrectionReport(WireModel):
+    """The final tracker-based correction of a placement (1.12)."""
+
+    state: CorrectionState
+    steps: Int = Field(default=0, ge=0, description="correction moves made so far")
+    max_steps: Int = Field(default=0, ge=0, description="at most this many (config)")
+    measurements: list[CorrectionMeasurement] = Field(default_factory=list)
+    residual_mm: Float | None = Field(default=None, description="the last measurement's error")
+    residual_deg: Float | None = None
+    reason: str = Field(default="", description="in words, with the figures")
+
+
 class ExecutionMessage(TopicSample):
     """A plan's state changed, or progress while it executes (at most 10 Hz)."""
 
@@ -209,6 +234,11 @@ class ExecutionMessage(TopicSample):
     code: str = Field(default="", description="why it stopped or was refused (machine code)")
     message: str = Field(default="", description="the same, as a sentence for the operator")
     session_id: str | None = Field(default=None, description="the session that caused it")
+    correction: CorrectionReport | None = Field(
+        default=None,
+        description="1.12: a placement's tracker-based correction after its trajectory (the "
+        "state stays 'executing' until it ends)",
+    )
 
 
 # -- target, instrument_preview (1.7): navigation; the models live with their family ------------
@@ -498,6 +528,8 @@ __all__ = [
     "AvatarSkeleton",
     "CalibrationMessage",
     "ClickerMessage",
+    "CorrectionMeasurement",
+    "CorrectionReport",
     "ExecutionMessage",
     "FramesMessage",
     "HmdMessage",

@@ -26,6 +26,8 @@ FAMILIES: dict[int, str] = {
     10: "avatar (the operator's collision shapes on the avatar topic)",
     11: "workflow (workflow_start/advance/back/abort, get_workflow, workflow_state, workflow "
     "topic, error code wrong_step)",
+    12: "correction (the execution topic's correction report of a placement; on a TMS head "
+    "motion, the re-targeted plan's trajectory_preview sent unsolicited to the lease holder)",
 }
 MINOR = max(FAMILIES)
 PACKED_HANDS_MINOR = 6  # from 1.6, hands may be sent packed (and are forwarded as they came)

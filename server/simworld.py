@@ -166,6 +166,12 @@ class SimWorld:
         with self._lock:
             return self.T_N_O_head @ self.T_O_head_MRI
 
+    def set_patient_pose(self, T_N_O_head: Mat4) -> None:
+        """Move the patient: the marker and the anatomy with it (``O_head <- MRI`` is rigid)."""
+        m = tf.validate(T_N_O_head, "T_N_O_head")
+        with self._lock:
+            self.T_N_O_head = m.copy()
+
     def set_clicker_pose(self, T_N_O_clicker: Mat4) -> None:
         m = tf.validate(T_N_O_clicker, "T_N_O_clicker")
         with self._lock:

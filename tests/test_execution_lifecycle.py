@@ -129,6 +129,8 @@ def _drive(state: PlanState) -> tuple[PlanLifecycle, str, float]:
             life.start(pid, now)
             if state is PlanState.DONE:
                 life.finish(pid, now + plan.trajectory.duration)
+            elif state is PlanState.CORRECTING:
+                life.settle(pid, now + plan.trajectory.duration)
             elif state is PlanState.STOPPED:
                 life.stop(pid, now + 0.5, Reason("operator_stop", "test"))
     assert life.status(pid).state is state
@@ -137,6 +139,7 @@ def _drive(state: PlanState) -> tuple[PlanLifecycle, str, float]:
 
 CALLS: dict[Event, Callable[[PlanLifecycle, str, float], object]] = {
     Event.START: lambda life, pid, now: life.start(pid, now),
+    Event.SETTLE: lambda life, pid, now: life.settle(pid, now),
     Event.FINISH: lambda life, pid, now: life.finish(pid, now),
     Event.STOP: lambda life, pid, now: life.stop(pid, now, Reason("x", "x")),
     Event.FAULT: lambda life, pid, now: life.fault(pid, now, Reason("x", "x")),

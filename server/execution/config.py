@@ -57,6 +57,8 @@ class ExecutionConfig:
     min_quality: Quality = Quality.GOOD  # FRI connection quality needed to move
     joint_deviation_tolerance: float = 0.05  # rad, commanded vs measured joint position
     tool_deviation_tolerance: float = 0.01  # m, tracked tool vs the robot's kinematics
+    patient_motion_tolerance: float = 0.002  # m, patient marker vs its pose at plan time
+    patient_rotation_tolerance: float = math.radians(1.0)  # rad, the same
     # -- confirm-time re-validation --------------------------------------------------------
     start_tolerance: float = 0.01  # rad, plan start vs measured joints (max over joints)
     position_margin: float = 0.03  # rad inside each joint limit
@@ -82,6 +84,8 @@ class ExecutionConfig:
                 "decision_budget",
                 "joint_deviation_tolerance",
                 "tool_deviation_tolerance",
+                "patient_motion_tolerance",
+                "patient_rotation_tolerance",
                 "start_tolerance",
                 "command_period",
                 "jerk_ramp",

@@ -55,6 +55,7 @@ class PlanState(StrEnum):
     PREVIEWED = "previewed"
     CONFIRMED = "confirmed"
     EXECUTING = "executing"
+    CORRECTING = "correcting"  # the trajectory ended: the tracker-based correction runs
     DONE = "done"
     STOPPED = "stopped"
     FAULTED = "faulted"
@@ -68,6 +69,8 @@ class Event(StrEnum):
     REFUSE = "refuse"
     SUPERSEDE = "supersede"
     START = "start"
+    SETTLE = "settle"  # the trajectory ended and the correction begins (instead of finish)
+    CORRECT = "correct"  # one bounded correction move, covered by the plan's confirm
     FINISH = "finish"
     STOP = "stop"
     FAULT = "fault"
@@ -85,12 +88,19 @@ TRANSITIONS: dict[tuple[PlanState, Event], PlanState] = {
     (PlanState.EXECUTING, Event.FINISH): PlanState.DONE,
     (PlanState.EXECUTING, Event.STOP): PlanState.STOPPED,
     (PlanState.EXECUTING, Event.FAULT): PlanState.FAULTED,
+    (PlanState.EXECUTING, Event.SETTLE): PlanState.CORRECTING,
+    (PlanState.CORRECTING, Event.CORRECT): PlanState.CORRECTING,
+    (PlanState.CORRECTING, Event.FINISH): PlanState.DONE,
+    (PlanState.CORRECTING, Event.STOP): PlanState.STOPPED,
+    (PlanState.CORRECTING, Event.FAULT): PlanState.FAULTED,
 }
 
 TERMINAL: frozenset[PlanState] = frozenset(
     s for s in PlanState if not any(a == s for a, _ in TRANSITIONS)
 )
-ACTIVE: frozenset[PlanState] = frozenset({PlanState.CONFIRMED, PlanState.EXECUTING})
+ACTIVE: frozenset[PlanState] = frozenset(
+    {PlanState.CONFIRMED, PlanState.EXECUTING, PlanState.CORRECTING}
+)
 
 
 def mermaid() -> str:
@@ -151,6 +161,8 @@ class Plan:
     q_start: Array  # (7,) rad, the configuration the plan was built from
     watch_avatar: bool = False  # the supervisor also watches the operator's avatar
     label: str = ""  # for the operator, e.g. "park"
+    patient_reference: Array | None = None  # N <- O_head when planned: the supervisor stops
+    # the plan when the patient marker leaves it by more than the patient motion tolerance
 
 
 def make_plan(
@@ -160,6 +172,7 @@ def make_plan(
     *,
     watch_avatar: bool = False,
     label: str = "",
+    patient_reference: ArrayLike | None = None,
 ) -> Plan:
     """A plan with its content-hash id; the trajectory must start at ``q_start``."""
     q0 = np.asarray(q_start, dtype=np.float64)
@@ -168,7 +181,13 @@ def make_plan(
     gap = float(np.max(np.abs(trajectory.positions[0] - q0)))
     if gap > 1e-9:
         raise InvalidPlan(f"the trajectory starts {gap:.3e} rad away from q_start")
-    return Plan(plan_id(trajectory, q0), kind, trajectory, q0.copy(), watch_avatar, label)
+    ref = None
+    if patient_reference is not None:
+        ref = np.array(patient_reference, dtype=np.float64)
+        if ref.shape != (4, 4) or not np.all(np.isfinite(ref)):
+            raise InvalidPlan("patient_reference must be a finite 4x4 transform")
+    pid = plan_id(trajectory, q0)
+    return Plan(pid, kind, trajectory, q0.copy(), watch_avatar, label, ref)
 
 
 # -- results ---------------------------------------------------------------------------------
@@ -198,6 +217,7 @@ class RefusalCode(StrEnum):
     START_MISMATCH = "start_mismatch"
     LIMITS = "limits"
     SCENE = "scene"  # the owner's re-validation (e.g. collision against the scene now) failed
+    CORRECTION_STEPS = "correction_steps"  # more correction moves than the confirm covers
 
 
 #: refusals after which the plan is ``refused`` (it failed re-validation); the others leave it
@@ -337,14 +357,19 @@ class PlanLifecycle:
         r = self._plans[self._active]
         assert r.confirmed_at is not None and r.lease_generation is not None
         return ExecutionSnapshot(
-            r.plan.plan_id, r.session, r.lease_generation, r.confirmed_at, r.plan.watch_avatar
+            r.plan.plan_id,
+            r.session,
+            r.lease_generation,
+            r.confirmed_at,
+            r.plan.watch_avatar,
+            r.plan.patient_reference is not None,
         )
 
     def progress(self, plan_id: str, now: float) -> Progress:
         """Fraction and time left from the trajectory and ``now`` (at the planned pace)."""
         r = self._get(plan_id)
         d = r.plan.trajectory.duration
-        if r.state is PlanState.DONE:
+        if r.state in (PlanState.DONE, PlanState.CORRECTING):
             elapsed = d
         elif r.started_at is None:
             elapsed = 0.0
@@ -455,7 +480,14 @@ class PlanLifecycle:
                 current=lease.generation,
             )
         # 2. re-validation against the current state
-        ex = ExecutionSnapshot(plan_id, session, lease_generation, now, rec.plan.watch_avatar)
+        ex = ExecutionSnapshot(
+            plan_id,
+            session,
+            lease_generation,
+            now,
+            rec.plan.watch_avatar,
+            rec.plan.patient_reference is not None,
+        )
         faults = assess(replace(inputs, execution=ex), self.config, now)
         if faults:
             return refuse(
@@ -508,9 +540,78 @@ class PlanLifecycle:
         rec.started_at = now
         return audit
 
-    def finish(self, plan_id: str, now: float) -> AuditRecord:
-        """The robot reached the end of the trajectory."""
-        return self._end(plan_id, Event.FINISH, now, Reason("ok", "reached the goal"))
+    def finish(self, plan_id: str, now: float, reason: Reason | None = None) -> AuditRecord:
+        """The robot reached the end of the trajectory (or its correction ended: ``reason``
+        says how, e.g. ``on_target`` with the residual the tracker measures)."""
+        return self._end(plan_id, Event.FINISH, now, reason or Reason("ok", "reached the goal"))
+
+    def settle(self, plan_id: str, now: float, message: str = "") -> AuditRecord:
+        """The trajectory ended; the plan stays active while its correction runs."""
+        return self._apply(self._get(plan_id), Event.SETTLE, now, "ok", message)
+
+    def correct(
+        self,
+        plan_id: str,
+        trajectory: JointTrajectory,
+        *,
+        step: int,
+        max_steps: int,
+        inputs: SupervisorInputs,
+        now: float,
+        message: str = "",
+    ) -> AuditRecord | Refusal:
+        """Accept or refuse correction move ``step`` of ``max_steps`` of a plan in correction.
+
+        The plan's confirm covers it when: the plan is the active one and ``correcting``; the
+        step is within ``max_steps``; every input is healthy for the plan's execution (its lease
+        holder and generation included: :func:`assess` with the plan's execution snapshot); the
+        move starts within ``start_tolerance`` of the measured joints and stays within the
+        margined limits. A refusal leaves the plan ``correcting`` (the caller ends it)."""
+        rec = self._plans.get(plan_id)
+
+        def refuse(code: RefusalCode, text: str) -> Refusal:
+            audit = AuditRecord(
+                Event.REFUSE,
+                plan_id,
+                0 if rec is None else rec.revision,
+                "" if rec is None else rec.session,
+                "" if rec is None else rec.client,
+                PlanState.REFUSED if rec is None else rec.state,
+                code.value,
+                text,
+                now,
+            )
+            self._audit.append(audit)
+            return Refusal(code, text, MappingProxyType({"step": step}), audit)
+
+        if rec is None:
+            return refuse(RefusalCode.UNKNOWN_PLAN, f"no plan {plan_id} was previewed")
+        if rec.state is not PlanState.CORRECTING or self._active != plan_id:
+            return refuse(RefusalCode.WRONG_STATE, f"plan {plan_id} is {rec.state.value}")
+        if not 1 <= step <= max_steps:
+            return refuse(
+                RefusalCode.CORRECTION_STEPS,
+                f"correction step {step} is beyond the {max_steps} the confirm covers",
+            )
+        ex = self.execution()
+        faults = assess(replace(inputs, execution=ex), self.config, now)
+        if faults:
+            return refuse(RefusalCode.INPUTS_UNHEALTHY, "; ".join(f.reason.message for f in faults))
+        mq = inputs.fri.measured_q
+        measured = None if mq is None else np.asarray(mq, dtype=np.float64).reshape(-1)
+        if measured is None or measured.shape != (N_JOINTS,) or not np.all(np.isfinite(measured)):
+            return refuse(RefusalCode.INPUTS_UNHEALTHY, "no measured joint position")
+        gap = float(np.max(np.abs(trajectory.positions[0] - measured)))
+        if gap > self.config.start_tolerance:
+            return refuse(
+                RefusalCode.START_MISMATCH,
+                f"the correction starts {gap:.4f} rad from the robot "
+                f"(tolerance {self.config.start_tolerance:.4f} rad)",
+            )
+        v = check_trajectory(trajectory, self.limits, self.config.command_period)
+        if v is not None:
+            return refuse(RefusalCode.LIMITS, v.message)
+        return self._apply(rec, Event.CORRECT, now, "ok", message)
 
     def stop(self, plan_id: str, now: float, reason: Reason) -> AuditRecord:
         """Motion was stopped (supervisor stop, operator stop, shutdown) before the end."""

@@ -58,6 +58,7 @@ class Cause(StrEnum):
     TOOL_MARKER = "tool_marker"
     DEVIATION = "deviation"  # tracking deviation stale or beyond tolerance
     AVATAR = "avatar"  # operator avatar stale, separation or swept-volume violated
+    PATIENT_MOTION = "patient_motion"  # the patient marker left its pose of the plan's making
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,17 @@ class ExecutionSnapshot:
     lease_generation: int  # the lease generation that confirm was accepted under
     confirmed_at: float  # stamp of the accepted confirm
     watch_avatar: bool = False  # the plan also depends on the operator's avatar
+    watch_patient: bool = False  # the plan's goal follows the patient marker (TMS re-target)
+
+
+@dataclass(frozen=True)
+class PatientMotionSnapshot:
+    """How far the patient marker is from its pose when the plan was made (a short mean of the
+    latest readings against the plan's reference); None: not measured (no fresh reading)."""
+
+    stamp: float | None = None
+    translation: float | None = None  # m
+    rotation: float | None = None  # rad
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,6 +133,7 @@ class SupervisorInputs:
     tool_marker: float | None = None
     deviation: DeviationSnapshot = field(default_factory=DeviationSnapshot)
     avatar: AvatarSnapshot = field(default_factory=AvatarSnapshot)
+    patient_motion: PatientMotionSnapshot = field(default_factory=PatientMotionSnapshot)
 
 
 # -- decisions -------------------------------------------------------------------------------
@@ -278,6 +291,21 @@ def assess(inputs: SupervisorInputs, config: ExecutionConfig, now: float) -> tup
                 Cause.AVATAR,
                 "separation",
                 av.separation_detail or "the operator is closer than the separation distance",
+            )
+    # the patient, for plans whose goal follows the patient marker
+    pm = inputs.patient_motion
+    if ex is not None and ex.watch_patient and pm.translation is not None:
+        rot = pm.rotation if pm.rotation is not None else 0.0
+        if not (
+            pm.translation <= c.patient_motion_tolerance and rot <= c.patient_rotation_tolerance
+        ):
+            fail(
+                Cause.PATIENT_MOTION,
+                "patient_moved",
+                f"the patient marker moved {pm.translation * 1e3:.1f} mm / "
+                f"{math.degrees(rot):.2f} deg since the plan was made (tolerance "
+                f"{c.patient_motion_tolerance * 1e3:.1f} mm / "
+                f"{math.degrees(c.patient_rotation_tolerance):.1f} deg): the target is recomputed",
             )
     return tuple(out)
 

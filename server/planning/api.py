@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from devices.iiwa.trajectory import JointTrajectory
+from server.planning.approach import cartesian_approach
 from server.planning.editing import edit_waypoint
 from server.planning.errors import PlanningError
 from server.planning.ik import IkConfig, IkSolution, solve_ik
@@ -31,6 +33,7 @@ from server.planning.placement import PlacementConfig, PlacementPlan, plan_place
 from server.planning.robot import Kinematics, planning_limits
 from server.planning.scene import Clearance, CollisionScene
 from server.planning.scene_spec import OperatorShape, SceneSpec
+from server.planning.timing import TimingConfig, time_parameterize
 
 Array = NDArray[np.float64]
 
@@ -149,6 +152,37 @@ def ik(
         _kinematics(),
         config,
     )
+
+
+def correction(
+    spec: SceneRef,
+    T_base_tcp: ArrayLike,
+    q_now: ArrayLike,
+    operator: Sequence[OperatorShape] = (),
+    contact_within: float = 0.01,
+    speed_factor: float = 0.05,
+    step: float = 0.0005,
+    position_margin: float = 0.02,
+) -> JointTrajectory:
+    """A placement's correction move: from ``q_now`` straight (in Cartesian space, every
+    ``step`` m collision-checked, the instrument allowed on the anatomy within
+    ``contact_within`` m of the goal) to the TCP pose ``T_base_tcp``, timed at
+    ``speed_factor`` of the limits, rest to rest. Raises the approach's ``ApproachBlocked``."""
+    scene = scene_for(spec, operator)
+    inst = scene.spec.instrument
+    T_flange_tcp = inst.T_flange_tcp if inst else np.eye(4)
+    T = np.asarray(T_base_tcp, dtype=np.float64) @ np.linalg.inv(T_flange_tcp)
+    limits = planning_limits(position_margin)
+    kin = _kinematics()
+    q0 = np.asarray(q_now, dtype=np.float64)
+    before = scene.contact_allowed
+    try:
+        path = cartesian_approach(
+            scene, kin, q0, T, limits, step=step, contact_within=contact_within
+        )
+    finally:
+        scene.contact_allowed = before
+    return time_parameterize(path, limits, TimingConfig(speed_factor=speed_factor))
 
 
 @dataclass(frozen=True, eq=False)

@@ -43,15 +43,20 @@ def cartesian_approach(
     limits: JointLimits,
     step: float = 0.002,
     max_joint_step: float = 0.05,
+    contact_within: float | None = None,
 ) -> Array:
-    """Joint configurations (M, 7) from q_pre to the final flange pose along the straight line."""
+    """Joint configurations (M, 7) from q_pre to the final flange pose along the straight line.
+
+    ``contact_within`` (m): the distance from the final pose within which the instrument may
+    touch the anatomy (default the scene's contact tolerance; a correction at the goal passes its
+    bound: the instrument already rests there)."""
     T_pre = kin.fk(q_pre)
     poses = line_poses(T_pre, T_base_flange_final, step)
     gc, psi = arm_angle(q_pre)
     analytic = solve_batch(poses, psi, [gc])[0]  # every step at once
     path = [q_pre]
     before = scene.contact_allowed
-    tol = scene.spec.margins.contact_tolerance
+    tol = scene.spec.margins.contact_tolerance if contact_within is None else contact_within
     try:
         for k, T in enumerate(poses[1:], start=1):
             near = np.linalg.norm(T[:3, 3] - T_base_flange_final[:3, 3]) <= tol + 1e-12

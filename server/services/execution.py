@@ -36,11 +36,11 @@ import math
 import time
 from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from devices.iiwa.messages import Quality, SafetyState, SessionState
 from protocol.errors import ErrorCode, ProtocolError
@@ -53,7 +53,8 @@ from protocol.execution import (
     StopMotion,
     Waypoint,
 )
-from protocol.topics import ExecutionMessage
+from protocol.messages import Alert
+from protocol.topics import CorrectionMeasurement, CorrectionReport, ExecutionMessage
 from server.events import (
     DeviceEvent,
     ExecutionConfirmed,
@@ -80,14 +81,27 @@ from server.execution import (
     make_plan,
     plan_joint_move,
 )
-from server.execution.lifecycle import UnknownPlan
+from server.execution.correction import (
+    CorrectionConfig,
+    CorrectionUnavailable,
+    Measurement,
+    PatientTarget,
+    Verdict,
+    corrected_goal,
+    decide,
+    measure,
+    pose_distance,
+    window_mean,
+)
+from server.execution.lifecycle import Refusal, UnknownPlan
 from server.execution.operator_watch import RobotCapsules, SweptPath, WatchResult, watch
-from server.execution.supervisor import AvatarSnapshot
+from server.execution.supervisor import AvatarSnapshot, PatientMotionSnapshot
 from server.lease import LeaseChanged
 from server.routing import Request, Rule
 from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
 
 if TYPE_CHECKING:
+    from devices.iiwa.trajectory import JointTrajectory
     from server.devices.iiwa import IiwaService
     from server.planning.robot import Kinematics
     from server.services.avatar import AvatarService, AvatarState
@@ -98,6 +112,79 @@ Revalidate = Callable[[Plan], Awaitable[Reason | None]]
 
 
 EXECUTION_MINOR = 5  # the protocol family of these requests
+CORRECTION_MINOR = 12  # the execution topic's correction report, the re-target announcement
+
+PlanMove = Callable[[np.ndarray, np.ndarray], Awaitable["JointTrajectory"]]
+"""A plan owner's correction move: (measured joints, TCP goal in robot_base) -> a slow, straight,
+collision-checked trajectory from those joints (raises with the reason when there is none)."""
+
+
+@dataclass(frozen=True)
+class CorrectionSpec:
+    """How a placement is corrected after its trajectory: its goal relative to the patient and
+    the owner's move planner; or, ``target`` None, why it cannot be (``unavailable``)."""
+
+    target: PatientTarget | None
+    plan_move: PlanMove | None = None
+    unavailable: str = ""
+
+
+class CorrectionServiceConfig(BaseModel):
+    """``[services.execution.correction]``: the final tracker-based correction. mm, deg, s."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    enabled: bool = Field(
+        default=True,
+        description="after a placement to a navigation target: measure the instrument with the "
+        "tracker and correct it (needs the tool and patient markers, flange <- O_tool and "
+        "O_head <- MRI)",
+    )
+    tolerance_mm: float = Field(default=0.5, gt=0.0, le=10.0, description="on target below")
+    tolerance_deg: float = Field(default=0.2, gt=0.0, le=5.0)
+    bound_mm: float = Field(default=5.0, gt=0.0, le=20.0, description="above: stop, plan again")
+    bound_deg: float = Field(default=2.0, gt=0.0, le=10.0)
+    max_steps: int = Field(default=3, ge=0, le=10, description="correction moves at most")
+    settle_s: float = Field(default=0.2, ge=0.0, le=5.0, description="rest before measuring")
+    window_s: float = Field(default=0.5, gt=0.0, le=5.0, description="readings averaged")
+    min_readings: int = Field(default=10, ge=3, le=10_000, description="per marker, in window")
+    speed_factor: float = Field(default=0.05, gt=0.0, le=0.5, description="of the limits")
+    move_timeout_s: float = Field(default=30.0, gt=0.0, le=300.0)
+
+    def core(self) -> CorrectionConfig:
+        return CorrectionConfig(
+            tolerance_m=self.tolerance_mm * 1e-3,
+            tolerance_rad=math.radians(self.tolerance_deg),
+            bound_m=self.bound_mm * 1e-3,
+            bound_rad=math.radians(self.bound_deg),
+            max_steps=self.max_steps,
+        )
+
+
+@dataclass
+class _Report:
+    """A placement's correction as it goes (the wire's ``CorrectionReport``)."""
+
+    state: str
+    max_steps: int
+    steps: int = 0
+    measurements: list[tuple[int, float, float]] = field(default_factory=list)  # step, m, rad
+    reason: str = ""
+    final_q: np.ndarray | None = None  # where the last correction move ended
+
+    def wire(self) -> CorrectionReport:
+        last = self.measurements[-1] if self.measurements else None
+        return CorrectionReport(
+            state=self.state,
+            steps=self.steps,
+            max_steps=self.max_steps,
+            measurements=[
+                CorrectionMeasurement(step=k, translation_mm=d * 1e3, rotation_deg=math.degrees(a))
+                for k, d, a in self.measurements
+            ],
+            residual_mm=None if last is None else last[1] * 1e3,
+            residual_deg=None if last is None else math.degrees(last[2]),
+            reason=self.reason[:512],
+        )
 
 
 class ExecutionServiceConfig(ServiceConfig):
@@ -120,6 +207,18 @@ class ExecutionServiceConfig(ServiceConfig):
     joint_deviation_tolerance: float = Field(default=0.05, gt=0.0, le=0.5, description="rad")
     step_hz: float = Field(default=200.0, ge=20.0, le=1000.0, description="supervisor steps")
     progress_hz: float = Field(default=10.0, gt=0.0, le=50.0)
+    patient_motion_tolerance_mm: float = Field(
+        default=2.0,
+        gt=0.0,
+        le=50.0,
+        description="a plan whose goal follows the patient (TMS) stops when the patient marker "
+        "moves more than this from its pose when planned",
+    )
+    patient_motion_tolerance_deg: float = Field(default=1.0, gt=0.0, le=30.0)
+    patient_window_s: float = Field(
+        default=0.1, gt=0.0, le=1.0, description="patient marker readings averaged for it"
+    )
+    correction: CorrectionServiceConfig = Field(default_factory=CorrectionServiceConfig)
 
     def core(self, command_period: float) -> ExecutionConfig:
         return ExecutionConfig(
@@ -131,6 +230,8 @@ class ExecutionServiceConfig(ServiceConfig):
             tool_marker_budget=self.tool_marker_budget_s,
             start_tolerance=self.start_tolerance,
             joint_deviation_tolerance=self.joint_deviation_tolerance,
+            patient_motion_tolerance=self.patient_motion_tolerance_mm * 1e-3,
+            patient_rotation_tolerance=math.radians(self.patient_motion_tolerance_deg),
             command_period=command_period,
         )
 
@@ -170,6 +271,13 @@ class ExecutionService(Service):
         self._watch_pending = False
         self.watch_checks = 0
         self.watch_us: list[float] = []  # the last 256 check times (thread CPU), microseconds
+        # the final correction (placements) and the patient watch (plans that follow the patient)
+        self.correction = self.config.correction.core()
+        self._corrections: dict[str, CorrectionSpec] = {}
+        self.reports: dict[str, _Report] = {}  # plan id -> its correction (the last 16 plans)
+        self._correcting: asyncio.Task[None] | None = None
+        self._move_done: asyncio.Future[str] | None = None
+        self._patient: tuple[str, float, PatientMotionSnapshot] | None = None  # plan, stamp, it
 
     def __repr__(self) -> str:
         return f"<ExecutionService {self.supervisor!r} executing={self._executing}>"
@@ -236,12 +344,19 @@ class ExecutionService(Service):
             "stops": self.stops,
             "audit_errors": self.audit_errors,
             "operator_checks": self.watch_checks,
+            "corrections": sum(r.steps for r in self.reports.values()),
         }
         if self._executing is not None:
-            return ServiceStatus("executing", True, detail=self._executing, counters=counters)
+            r = self.reports.get(self._executing)
+            what = "" if r is None else f" ({r.state}: {r.reason})"
+            return ServiceStatus(
+                "executing", True, detail=f"{self._executing}{what}", counters=counters
+            )
         if isinstance(d, Stop):
             return ServiceStatus("stopped", True, detail=d.reason.message, counters=counters)
-        return ServiceStatus("idle", True, detail="no motion", counters=counters)
+        last = next(reversed(self.reports.values()), None)
+        detail = "no motion" if last is None else f"no motion; last correction: {last.reason}"
+        return ServiceStatus("idle", True, detail=detail, counters=counters)
 
     # -- inputs --------------------------------------------------------------------------------
     def inputs(self, now: float) -> SupervisorInputs:
@@ -279,7 +394,36 @@ class ExecutionService(Service):
             tool_marker=_edge_stamp(ctx, "O_tool"),
             deviation=deviation,
             avatar=self._avatar_snapshot(None if active is None else active.plan_id),
+            patient_motion=self._patient_motion(None if active is None else active.plan_id, now),
         )
+
+    def _patient_motion(self, plan_id: str | None, now: float) -> PatientMotionSnapshot:
+        """The patient marker against ``plan_id``'s reference: the mean of its readings of the
+        last ``patient_window_s`` (fresh within the marker's budget), at most once a reading."""
+        if plan_id is None:
+            return PatientMotionSnapshot()
+        try:
+            ref = self.lifecycle.plan(plan_id).patient_reference
+        except UnknownPlan:
+            return PatientMotionSnapshot()
+        ctx = self._ctx
+        e = None if ref is None or ctx is None else ctx.frames.edge("N", "O_head")
+        if e is None or ref is None or ctx is None:
+            return PatientMotionSnapshot()
+        cached = self._patient
+        if cached is not None and cached[0] == plan_id and cached[1] == e.stamp:
+            return cached[2]
+        start = max(e.stamp - self.config.patient_window_s, now - self.core.patient_marker_budget)
+        Ts = [x.T for x in ctx.frames.history("N", "O_head") if x.stamp >= start]
+        if not Ts:
+            return PatientMotionSnapshot()
+        from server.calibration import average_poses
+
+        mean = average_poses(np.array(Ts), reject_k=None).T
+        d, a = pose_distance(ref, mean)
+        snap = PatientMotionSnapshot(stamp=e.stamp, translation=d, rotation=a)
+        self._patient = (plan_id, e.stamp, snap)
+        return snap
 
     # -- the operator watch --------------------------------------------------------------------
     def _avatar_snapshot(self, plan_id: str | None = None) -> AvatarSnapshot:
@@ -453,10 +597,18 @@ class ExecutionService(Service):
             self._end(plan, "stop", decision.reason)
             return
         st = self._iiwa.latest() if self._iiwa is not None else None
-        if st is not None and st.snapshot.request_id == self._exec_request:
+        req = self._exec_request
+        if st is not None and req is not None and st.snapshot.request_id == req:
             follower = str(st.snapshot.follower)
             if follower == "done":
-                self._end(plan, "finish", None)
+                self._exec_request = None
+                if self._move_done is not None:  # a correction move reached its goal
+                    if not self._move_done.done():
+                        self._move_done.set_result("done")
+                elif plan in self._corrections:
+                    self._begin_correction(plan, now)
+                else:
+                    self._end(plan, "finish", None)
                 return
             if follower == "fault":
                 self._end(plan, "fault", Reason("follower_fault", "the FRI follower faulted"))
@@ -474,8 +626,14 @@ class ExecutionService(Service):
         now = ctx.clock()
         self._executing = None
         self._exec_request = None
+        task, self._correcting = self._correcting, None
+        if task is not None and task is not asyncio.current_task():
+            task.cancel()  # a stop during the correction ends it
+        if self._move_done is not None and not self._move_done.done():
+            self._move_done.cancel()
+        self._move_done = None
         if how == "finish":
-            self.lifecycle.finish(plan_id, now)
+            self.lifecycle.finish(plan_id, now, reason)
         else:
             assert reason is not None
             if self._iiwa is not None:
@@ -489,6 +647,7 @@ class ExecutionService(Service):
         self._flush_audit()
         self._publish_progress(plan_id, now, reason)
         self._emit_ended(plan_id, reason, by)
+        self._corrections.pop(plan_id, None)
 
     def _emit_ended(
         self, plan_id: str, reason: Reason | None, by: tuple[str, str] = ("", "")
@@ -508,6 +667,223 @@ class ExecutionService(Service):
                 client=by[1],
             )
         )
+
+    # -- the final correction ------------------------------------------------------------------
+    def _begin_correction(self, plan_id: str, now: float) -> None:
+        """The placement's trajectory ended: correct it (or say why not) before it is done."""
+        spec = self._corrections[plan_id]
+        cfg = self.config.correction
+        why = spec.unavailable
+        if not cfg.enabled:
+            why = "the correction is off (services.execution.correction.enabled)"
+        elif spec.target is None and not why:
+            why = "the plan's goal is not a navigation target"
+        if why or spec.target is None:
+            self.reports[plan_id] = _Report("unavailable", cfg.max_steps, reason=why)
+            self._keep_reports()
+            self._end(plan_id, "finish", Reason("correction_unavailable", f"no correction: {why}"))
+            return
+        report = _Report("measuring", cfg.max_steps, reason="the tracker measures the instrument")
+        self.reports[plan_id] = report
+        self._keep_reports()
+        self.lifecycle.settle(plan_id, now, "the trajectory ended: the tracker measures")
+        self._flush_audit()
+        self._publish_progress(plan_id, now)
+        self._correcting = asyncio.create_task(
+            self._correct(plan_id, spec.target, spec, report), name=f"correction-{plan_id}"
+        )
+
+    def _keep_reports(self) -> None:
+        while len(self.reports) > 16:
+            self.reports.pop(next(iter(self.reports)))
+
+    def _active(self, plan_id: str) -> bool:
+        return self._executing == plan_id and self.plan_state(plan_id) is PlanState.CORRECTING
+
+    async def _correct(
+        self, plan_id: str, target: PatientTarget, spec: CorrectionSpec, report: _Report
+    ) -> None:
+        """Measure, decide, move; at most ``max_steps`` moves, each through the lifecycle's
+        ``correct`` (the plan's confirm covers them) and the supervisor, like every motion."""
+        ctx, iiwa = self._ctx, self._iiwa
+        assert ctx is not None and iiwa is not None
+        cfg = self.config.correction
+        try:
+            while True:
+                m = await self._measure_at_rest(plan_id, target)
+                if not self._active(plan_id):
+                    return
+                if isinstance(m, str):
+                    report.state, report.reason = "unavailable", m
+                    code = "correction_unavailable"
+                    self._end(plan_id, "finish", Reason(code, f"no correction: {m}"))
+                    return
+                report.measurements.append((report.steps, m.translation, m.rotation))
+                d = decide(m, report.steps, self.correction)
+                report.reason = d.message
+                self._audit_note(plan_id, "measure", d.code, d.message, m)
+                if d.verdict is Verdict.ON_TARGET:
+                    report.state = "on_target"
+                    self._end(plan_id, "finish", Reason(d.code, d.message))
+                    return
+                if d.verdict is Verdict.EXHAUSTED:
+                    report.state = "residual"
+                    self._end(plan_id, "finish", Reason(d.code, d.message))
+                    return
+                if d.verdict is Verdict.OUT_OF_BOUNDS:
+                    report.state = "out_of_bounds"
+                    self._alert("warning", d.code, d.message)
+                    self._end(plan_id, "stop", Reason(d.code, d.message))
+                    return
+                # correct: from the measured joints, in the robot's own TCP frame
+                st = iiwa.latest()
+                if st is None:
+                    raise RuntimeError("no robot state")
+                from devices.iiwa.model import forward_kinematics
+
+                q = np.asarray(st.snapshot.q, dtype=np.float64).copy()
+                T_now = forward_kinematics(q) @ target.T_flange_tcp
+                goal = corrected_goal(T_now, m)
+                report.state = "correcting"
+                self._publish_progress(plan_id, ctx.clock())
+                assert spec.plan_move is not None
+                try:
+                    traj = await spec.plan_move(q, goal)
+                except Exception as e:
+                    text = getattr(e, "message", None) or f"{type(e).__name__}: {e}"
+                    why = f"no correction move to the measured goal ({m.describe()} away): {text}"
+                    report.state, report.reason = "failed", why
+                    self._alert("warning", "correction_failed", why)
+                    self._end(plan_id, "stop", Reason("correction_failed", f"{why}: plan again"))
+                    return
+                if not self._active(plan_id):
+                    return
+                now = ctx.clock()
+                step = report.steps + 1
+                result = self.lifecycle.correct(
+                    plan_id,
+                    traj,
+                    step=step,
+                    max_steps=cfg.max_steps,
+                    inputs=self.inputs(now),
+                    now=now,
+                    message=f"{d.message}; a {traj.duration:.2f} s move",
+                )
+                self._flush_audit()
+                if isinstance(result, Refusal):
+                    report.state, report.reason = "failed", result.message
+                    self._end(plan_id, "stop", Reason(result.code.value, result.message))
+                    return
+                self._step()  # the supervisor's decision now, before the move is handed over
+                self._move_done = asyncio.get_running_loop().create_future()
+                started = await iiwa.execute(traj)
+                self._exec_request = started.request_id
+                report.steps = step
+                self._publish_progress(plan_id, ctx.clock())
+                await asyncio.wait_for(asyncio.shield(self._move_done), cfg.move_timeout_s)
+                self._move_done = None
+                report.final_q = np.asarray(traj.positions[-1], dtype=np.float64).copy()
+                report.state = "measuring"
+                if not self._active(plan_id):
+                    return
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:
+            ctx.log.exception("execution: the correction of %s failed", plan_id)
+            if self._active(plan_id):
+                report.state, report.reason = "failed", f"{type(e).__name__}: {e}"
+                self._end(plan_id, "fault", Reason("correction_failed", report.reason))
+
+    async def _measure_at_rest(self, plan_id: str, target: PatientTarget) -> Measurement | str:
+        """The tracker's measurement over one window with the robot at rest (a window in which
+        the joints moved is measured again, twice at most); a string says why there is none."""
+        ctx, iiwa = self._ctx, self._iiwa
+        assert ctx is not None and iiwa is not None
+        cfg = self.config.correction
+        await asyncio.sleep(cfg.settle_s)
+        for _ in range(3):
+            st0 = iiwa.latest()
+            start = ctx.clock()
+            await asyncio.sleep(cfg.window_s)
+            end = ctx.clock()
+            st1 = iiwa.latest()
+            if not self._active(plan_id):
+                return "the plan ended"
+            if st0 is None or st1 is None:
+                return "no robot state"
+            if float(np.max(np.abs(np.asarray(st1.snapshot.q) - st0.snapshot.q))) > 1e-4:
+                continue  # still settling
+            try:
+                return self._measure(target, start, end)
+            except CorrectionUnavailable as e:
+                return str(e)
+        return "the robot did not come to rest"
+
+    def _measure(self, target: PatientTarget, start: float, end: float) -> Measurement:
+        ctx = self._ctx
+        assert ctx is not None
+        X = _static(ctx, "flange", "O_tool")
+        if X is None:
+            raise CorrectionUnavailable("no hand-eye calibration (flange <- O_tool)")
+        reg = _static(ctx, "O_head", "MRI")
+        if reg is None:
+            raise CorrectionUnavailable("no patient registration (O_head <- MRI)")
+        n = self.config.correction.min_readings
+        tool = window_mean(_readings(ctx, "O_tool"), start, end, n, "tool marker")
+        head = window_mean(_readings(ctx, "O_head"), start, end, n, "patient marker")
+        return measure(tool.T, X, head.T, reg, target, tool.inlier_count, head.inlier_count)
+
+    def _audit_note(self, plan_id: str, what: str, code: str, message: str, m: Measurement) -> None:
+        """A measurement of the correction in the audit log, with its figures."""
+        ctx = self._ctx
+        assert ctx is not None
+        try:
+            st = self.lifecycle.status(plan_id)
+        except UnknownPlan:
+            return
+        self._flush_audit()  # the lifecycle's records first
+        detail = {
+            "translation_mm": m.translation * 1e3,
+            "rotation_deg": math.degrees(m.rotation),
+            "tool_readings": m.readings,
+            "patient_readings": m.patient_readings,
+            "message": message,
+            "state": st.state.value,
+        }
+        self._spawn(
+            ctx.store.append_audit(
+                who="ramsd",
+                session="",
+                client="",
+                what=f"correction {what} plan {plan_id}",
+                result=code,
+                detail=detail,
+            )
+        )
+
+    def _spawn(self, coro: Awaitable[Any]) -> None:
+        async def run() -> None:
+            try:
+                await coro
+            except Exception:
+                self.audit_errors += 1
+                assert self._ctx is not None
+                self._ctx.log.exception("execution: could not write the audit record")
+
+        task = asyncio.get_running_loop().create_task(run())
+        self._writes.add(task)
+        task.add_done_callback(self._writes.discard)
+
+    def _alert(self, level: str, code: str, message: str) -> None:
+        """An ``alert`` to the lease holder (the operator who confirmed)."""
+        assert self._ctx is not None
+        h = self._ctx.lease.holder
+        if h is None or h.closing:
+            return
+        try:
+            h.send(Alert(level=level, code=code, message=message[:1024], stamp=self._ctx.clock()))
+        except Exception:
+            self._ctx.log.exception("execution: could not send the alert")
 
     # -- requests ------------------------------------------------------------------------------
     def _require_robot(self) -> IiwaService:
@@ -559,19 +935,30 @@ class ExecutionService(Service):
         return make_plan("joint_move", traj, q0, label=label), speed
 
     def submit(
-        self, plan: Plan, session_id: str, client: str, revalidate: Revalidate | None = None
+        self,
+        plan: Plan,
+        session_id: str,
+        client: str,
+        revalidate: Revalidate | None = None,
+        correction: CorrectionSpec | None = None,
+        announce: Reason | None = None,
     ) -> None:
         """Make ``plan`` the latest preview for ``session_id``; nothing moves until its confirm.
 
         ``revalidate`` (the plan owner's check against the world at confirm time, e.g. collision
         with the operator's shapes now) is awaited before the lifecycle's own checks; a Reason it
-        returns refuses the confirm."""
+        returns refuses the confirm. ``correction``: the plan is a placement whose trajectory is
+        followed by the tracker-based correction (its confirm covers the bounded correction
+        moves). ``announce``: why the daemon made this preview by itself (e.g. a re-target),
+        sent with its first ``execution`` sample."""
         assert self._ctx is not None
         now = self._ctx.clock()
         self.lifecycle.preview(plan, session_id, client, now)
         self._revalidate = {plan.plan_id: revalidate} if revalidate is not None else {}
+        keep = {k: v for k, v in self._corrections.items() if k == self._executing}
+        self._corrections = {**keep, **({plan.plan_id: correction} if correction else {})}
         self._flush_audit()
-        self._publish_progress(plan.plan_id, now)
+        self._publish_progress(plan.plan_id, now, announce)
         self._ctx.events.emit(
             PreviewReady(
                 now,
@@ -625,7 +1012,11 @@ class ExecutionService(Service):
                 scene_fault = Reason("revalidation_failed", f"{type(e).__name__}: {e}")
         await self._prepare_watch(msg.plan_id)  # the operator now, just before the decision
         now = ctx.clock()
-        inputs = replace(self.inputs(now), avatar=self._avatar_snapshot(msg.plan_id))
+        inputs = replace(
+            self.inputs(now),
+            avatar=self._avatar_snapshot(msg.plan_id),
+            patient_motion=self._patient_motion(msg.plan_id, now),
+        )
         result = self.lifecycle.confirm(
             msg.plan_id,
             session=req.session.session_id,
@@ -715,6 +1106,9 @@ class ExecutionService(Service):
             state, fraction, left = "refused", 0.0, 0.0
         else:
             state, fraction, left = p.state.value, p.fraction, p.time_left
+            if p.state is PlanState.CORRECTING:  # on the wire: executing, with its report
+                state = PlanState.EXECUTING.value
+        report = self.reports.get(plan_id)
         ctx.publish(
             "execution",
             ExecutionMessage(
@@ -725,6 +1119,7 @@ class ExecutionService(Service):
                 time_left_s=max(0.0, left),
                 code="" if reason is None else reason.code,
                 message="" if reason is None else reason.message,
+                correction=None if report is None else report.wire(),
             ),
         )
 
@@ -767,6 +1162,23 @@ def _enum(kind: Any, value: int) -> Any:
         return kind(value)
     except ValueError:
         return None  # an unknown value fails closed in the supervisor
+
+
+def _static(ctx: ServiceContext, parent: str, child: str) -> np.ndarray | None:
+    """A calibration edge itself (never a path through the tracker or the robot)."""
+    e = ctx.frames.edge(parent, child)
+    if e is not None:
+        return np.asarray(e.T)
+    e = ctx.frames.edge(child, parent)
+    if e is not None:
+        from server import transforms as tf
+
+        return tf.invert(e.T)
+    return None
+
+
+def _readings(ctx: ServiceContext, marker: str) -> list[tuple[float, np.ndarray]]:
+    return [(e.stamp, np.asarray(e.T)) for e in ctx.frames.history("N", marker)]
 
 
 def _edge_stamp(ctx: ServiceContext, marker: str) -> float | None:

@@ -48,7 +48,7 @@ import pickle
 import tempfile
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from multiprocessing import shared_memory
 from typing import TYPE_CHECKING, Any, Literal
@@ -84,6 +84,7 @@ if TYPE_CHECKING:
     from server.services.execution import ExecutionService
 
 PLANNING_MINOR = 8  # the protocol family of this service
+RETARGET_MINOR = 12  # from 1.12 the re-targeted plan's preview is sent unsolicited
 Procedure = Literal["tms", "femoroplasty"]
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 N_FLAGS = 64
@@ -163,6 +164,15 @@ class PlanningServiceConfig(ServiceConfig):
     )
     job_timeout_s: float = Field(
         default=30.0, gt=0.0, le=600.0, description="a job still running then is killed"
+    )
+    retarget: bool = Field(
+        default=True,
+        description="TMS: a head marker motion beyond the execution's patient motion tolerance "
+        "during or after the approach stops the placement; a plan to the recomputed target is "
+        "then previewed to the operator (nothing moves until it is confirmed)",
+    )
+    reference_window_s: float = Field(
+        default=0.25, gt=0.0, le=2.0, description="patient marker readings averaged at plan time"
     )
     warm_up: bool = Field(
         default=True,
@@ -421,6 +431,20 @@ def edit_job(
     )
 
 
+def correction_job(
+    scene: SceneFile,
+    T_base_tcp: np.ndarray,
+    q_now: np.ndarray,
+    operator: tuple[OperatorShape, ...],
+    contact_within: float,
+    speed_factor: float,
+) -> Any:
+    """Worker: a placement's correction move (``api.correction``)."""
+    from server.planning import api
+
+    return api.correction(_scene(scene), T_base_tcp, q_now, operator, contact_within, speed_factor)
+
+
 def revalidate_job(
     scene: SceneFile, plan: PlacementPlan, operator: tuple[OperatorShape, ...]
 ) -> tuple[float, list[tuple[str, str]]] | None:
@@ -545,6 +569,16 @@ class _Job:
     why: str = ""  # why it was cancelled
 
 
+@dataclass(frozen=True, eq=False)
+class _Goal:
+    """A navigation target's placement: the goal in MRI, the instrument, and the patient
+    marker's pose when it was planned (the mean of a short window of readings)."""
+
+    T_MRI_goal: np.ndarray
+    T_flange_tcp: np.ndarray
+    T_N_patient: np.ndarray | None
+
+
 @dataclass
 class _Owned:
     """A preview this service made: its placement plan and the scene it was planned in."""
@@ -554,6 +588,8 @@ class _Owned:
     procedure: Procedure
     speed: float
     session_id: str
+    client: str = ""
+    goal: _Goal | None = None  # None: a plan to a pose, not to the navigation target
 
 
 @dataclass
@@ -565,6 +601,8 @@ class _Counters:
     revalidations: int = 0
     revalidation_refusals: int = 0
     scenes: int = 0
+    corrections: int = 0  # correction moves planned
+    retargets: int = 0  # plans made by the daemon after the patient moved
 
 
 class PlanningService(Service):
@@ -587,6 +625,8 @@ class PlanningService(Service):
         self.counters = _Counters()
         self.last_error = ""
         self.latest_preview: TrajectoryPreview | None = None  # the newest sent (for display)
+        self._unsubscribe: list[Any] = []
+        self._retarget: asyncio.Task[None] | None = None
 
     def __repr__(self) -> str:
         job = "" if self._job is None else f" job={self._job.request}#{self._job.request_id}"
@@ -603,12 +643,22 @@ class PlanningService(Service):
         )
         ctx.register(EditWaypoint, self._on_edit, Rule.lease_holder, since_minor=PLANNING_MINOR)
         ctx.register(CancelPlan, self._on_cancel, Rule.lease_holder, since_minor=PLANNING_MINOR)
+        from server.events import ExecutionEnded
+
+        self._unsubscribe = [ctx.events.subscribe(ExecutionEnded, self._on_ended)]
         execution = ctx.service("execution")
         robot = execution is not None and execution.status().ok
         if self.config.warm_up and robot:  # without a robot nothing can be planned
             self._warm = asyncio.create_task(self._warm_up(), name="planning-warm-up")
 
     async def stop(self) -> None:
+        for undo in self._unsubscribe:
+            undo()
+        self._unsubscribe = []
+        if self._retarget is not None:
+            self._retarget.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._retarget
         if self._warm is not None:
             self._warm.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
@@ -890,14 +940,15 @@ class PlanningService(Service):
 
     # -- jobs ----------------------------------------------------------------------------------
     def _begin(self, req: Request[Any]) -> _Job:
+        s = req.session
+        return self._begin_job(req.msg.type, req.id or 0, s.session_id, s.client)
+
+    def _begin_job(self, request: str, request_id: int, session_id: str, client: str) -> _Job:
         assert self._flags is not None
         if self._job is not None:
-            self._job.why = (
-                f"a newer {req.msg.type} (request {req.id}) from {req.session.client} replaced it"
-            )
+            self._job.why = f"a newer {request} (request {request_id}) from {client} replaced it"
             self._flags.set(self._job.cancel)
-        s = req.session
-        job = _Job(req.msg.type, req.id or 0, s.session_id, s.client, self._flags.take())
+        job = _Job(request, request_id, session_id, client, self._flags.take())
         self._job = job
         self._publish(job, "planning")
         return job
@@ -961,25 +1012,46 @@ class PlanningService(Service):
         return result
 
     def _finish(
-        self, req: Request[Any], job: _Job, result: PlanResult, owned: _Owned, old: str | None
+        self,
+        reply_to: int | None,
+        job: _Job,
+        result: PlanResult,
+        owned: _Owned,
+        old: str | None,
+        announce: Callable[[str], Reason] | None = None,
     ) -> TrajectoryPreview:
         """Submit the new plan to the lifecycle (superseding the previous preview) and reply."""
+        from server.execution.correction import PatientTarget
+        from server.services.execution import CorrectionSpec
+
         ctx = self._ctx
         assert ctx is not None
         execution = self._execution()
         traj = result.plan.trajectory
+        goal = owned.goal
+        follow = goal is not None and owned.procedure == "tms" and self.config.retarget
         plan = make_plan(
             "placement",
             traj,
             traj.positions[0],
             label=owned.procedure,
             watch_avatar=self._avatar() is not None,
+            patient_reference=goal.T_N_patient if follow and goal is not None else None,
         )
+        if goal is None:
+            correction = CorrectionSpec(None, unavailable="the plan's goal is a pose, not a target")
+        else:
+            correction = CorrectionSpec(
+                PatientTarget(goal.T_MRI_goal, goal.T_flange_tcp),
+                functools.partial(self._correction_move, plan.plan_id),
+            )
         execution.submit(
             plan,
-            req.session.session_id,
-            req.session.client,
+            owned.session_id,
+            owned.client,
             revalidate=functools.partial(self._revalidate, plan.plan_id),
+            correction=correction,
+            announce=None if announce is None else announce(plan.plan_id),
         )
         self._owned[plan.plan_id] = owned
         self._owned.move_to_end(plan.plan_id)
@@ -992,7 +1064,7 @@ class PlanningService(Service):
             update={
                 "plan_id": plan.plan_id,
                 "lease_generation": ctx.lease.generation,
-                "reply_to": req.id,
+                "reply_to": reply_to,
                 "supersedes": old,
             }
         )
@@ -1014,6 +1086,7 @@ class PlanningService(Service):
                 f"the robot is {active.state.value} plan {active.plan_id}: wait or stop it first",
             )
         T = self._in_base(msg.pose, "pose") if msg.pose is not None else self._navigation_target()
+        goal = None if msg.pose is not None else self._goal()
         q0 = execution.measured_joints()
         scene = await self._current_scene()
         operator = self._operator()
@@ -1032,8 +1105,9 @@ class PlanningService(Service):
             self.config.clearance_samples,
             scene.procedure,
         )
-        owned = _Owned(result.plan, scene, scene.procedure, speed, req.session.session_id)
-        return self._finish(req, job, result, owned, None)
+        s = req.session
+        owned = _Owned(result.plan, scene, scene.procedure, speed, s.session_id, s.client, goal)
+        return self._finish(req.id, job, result, owned, None)
 
     async def _on_edit(self, req: Request[EditWaypoint]) -> TrajectoryPreview:
         msg = req.msg
@@ -1084,8 +1158,17 @@ class PlanningService(Service):
             raise ProtocolError(
                 ErrorCode.refused, f"plan {msg.plan_id} was superseded while the edit was planned"
             )
-        new = _Owned(result.plan, owned.scene, owned.procedure, owned.speed, req.session.session_id)
-        return self._finish(req, job, result, new, msg.plan_id)
+        s = req.session
+        new = _Owned(
+            result.plan,
+            owned.scene,
+            owned.procedure,
+            owned.speed,
+            s.session_id,
+            s.client,
+            owned.goal,
+        )
+        return self._finish(req.id, job, result, new, msg.plan_id)
 
     def _on_cancel(self, req: Request[CancelPlan]) -> PlanCancelled:
         job = self._job
@@ -1094,6 +1177,159 @@ class PlanningService(Service):
         job.why = f"cancel_plan from {req.session.client}"
         self._flags.set(job.cancel)
         return PlanCancelled(cancelled=job.request_id)
+
+    # -- the placement's goal, its correction and the TMS re-target ------------------------------
+    def _goal(self) -> _Goal | None:
+        """The navigation target's goal in MRI, the instrument, the patient marker now."""
+        ctx = self._ctx
+        assert ctx is not None
+        inst = getattr(self._navigation(), "instrument", None)
+        e = ctx.frames.edge("MRI", "instrument_target")
+        if e is None or inst is None:
+            return None
+        T_ft = np.asarray(inst.T_flange_tcp, dtype=np.float64).copy()
+        return _Goal(np.asarray(e.T, dtype=np.float64).copy(), T_ft, self._patient_reference())
+
+    def _patient_reference(self) -> np.ndarray | None:
+        """N <- O_head: the mean of its readings of the last ``reference_window_s`` (outliers
+        rejected), or the latest alone when there are fewer than three; None when unseen."""
+        from server.calibration import CalibrationError, average_poses
+
+        ctx = self._ctx
+        assert ctx is not None
+        e = ctx.frames.edge("N", "O_head")
+        if e is None or ctx.clock() - e.stamp > 0.2:
+            return None
+        start = e.stamp - self.config.reference_window_s
+        Ts = [x.T for x in ctx.frames.history("N", "O_head") if x.stamp >= start]
+        if len(Ts) < 3:
+            return np.asarray(e.T, dtype=np.float64).copy()
+        try:
+            return average_poses(np.array(Ts)).T
+        except CalibrationError:
+            return np.asarray(e.T, dtype=np.float64).copy()
+
+    async def _correction_move(self, plan_id: str, q: np.ndarray, T_goal: np.ndarray) -> Any:
+        """The execution service's correction move of ``plan_id`` (see ``api.correction``)."""
+        from server.planning.errors import PlanningError
+
+        owned = self._owned.get(plan_id)
+        if owned is None:
+            raise ProtocolError(ErrorCode.refused, f"plan {plan_id}'s scene is no longer kept")
+        cfg = self._execution().config.correction
+        contact = cfg.bound_mm * 1e-3 + self.config.margins.contact_tolerance
+        pool = await self._pool()
+        try:
+            traj = await self._pool_run(
+                pool,
+                correction_job,
+                owned.scene.ref,
+                T_goal,
+                q,
+                self._operator(),
+                contact,
+                cfg.speed_factor,
+                timeout=self.config.job_timeout_s,
+            )
+        except PlanningError as e:
+            raise ProtocolError(ErrorCode.refused, _explain(e)) from None
+        self.counters.corrections += 1
+        return traj
+
+    def _on_ended(self, ev: Any) -> None:
+        """A TMS placement stopped because the patient moved: plan to the recomputed target."""
+        owned = self._owned.get(ev.plan_id)
+        if ev.code != "patient_moved" or owned is None or owned.goal is None:
+            return
+        if not self.config.retarget:
+            return
+        if self._retarget is not None and not self._retarget.done():
+            self._retarget.cancel()
+        self._retarget = asyncio.create_task(
+            self._retarget_plan(ev.plan_id, owned, ev.message), name="planning-retarget"
+        )
+
+    async def _retarget_plan(self, old: str, owned: _Owned, moved: str) -> None:
+        """After the robot has braked to rest: a new plan from where it stands to the goal the
+        moved head gives (the target is in MRI), previewed and announced to the operator who
+        confirmed the stopped one; nothing moves until that operator confirms it."""
+        ctx = self._ctx
+        assert ctx is not None and owned.goal is not None
+        try:
+            execution = self._execution()
+            await _robot_at_rest(execution)
+            holder = ctx.lease.holder
+            if holder is None or holder.session_id != owned.session_id:
+                ctx.log.info("planning: no re-target of %s: its operator lost the lease", old)
+                return
+            goal = _Goal(owned.goal.T_MRI_goal, owned.goal.T_flange_tcp, self._patient_reference())
+            try:
+                T = np.asarray(ctx.frames.get("robot_base", "MRI").T) @ goal.T_MRI_goal
+            except FrameError as e:
+                raise ProtocolError(
+                    ErrorCode.unavailable, f"the target cannot be placed: {e}"
+                ) from None
+            q0 = execution.measured_joints()
+            scene = await self._current_scene()
+            operator = self._operator()
+            job = self._begin_job("plan_request", 0, owned.session_id, owned.client)
+            result = await self._run(
+                job,
+                plan_job,
+                scene.ref,
+                T,
+                q0,
+                operator,
+                self._placement_config(owned.speed),
+                job.cancel,
+                self.config.preview_period_s,
+                self.config.clearance_samples,
+                scene.procedure,
+            )
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:
+            text = e.message if isinstance(e, ProtocolError) else f"{type(e).__name__}: {e}"
+            ctx.log.warning("planning: re-target of %s failed: %s", old, text)
+            self._tell(
+                "warning",
+                "patient_moved",
+                f"the patient moved during plan {old}; no plan to the recomputed target "
+                f"({text}): plan again",
+            )
+            return
+        self.counters.retargets += 1
+        new = _Owned(
+            result.plan, scene, scene.procedure, owned.speed, owned.session_id, owned.client, goal
+        )
+
+        def why(plan_id: str) -> Reason:
+            return Reason(
+                "patient_moved",
+                f"the patient moved during plan {old} ({moved}); plan {plan_id} goes to the "
+                f"recomputed target: preview it, and confirm it to move",
+            )
+
+        preview = self._finish(None, job, result, new, None, announce=why)
+        self._tell("warning", "patient_moved", why(preview.plan_id).message, preview)
+
+    def _tell(
+        self, level: str, code: str, message: str, preview: TrajectoryPreview | None = None
+    ) -> None:
+        """An ``alert`` to the lease holder, and (1.12) the preview it names, unsolicited."""
+        from protocol.messages import Alert
+
+        ctx = self._ctx
+        assert ctx is not None
+        h = ctx.lease.holder
+        if h is None or h.closing:
+            return
+        try:
+            h.send(Alert(level=level, code=code, message=message[:1024], stamp=ctx.clock()))
+            if preview is not None and h.minor >= RETARGET_MINOR:
+                h.send(preview)
+        except Exception:
+            ctx.log.exception("planning: could not tell the operator")
 
     # -- confirm-time re-validation --------------------------------------------------------------
     async def _revalidate(self, plan_id: str, plan: Plan) -> Reason | None:
@@ -1135,6 +1371,21 @@ class PlanningService(Service):
 
 
 # -- small helpers ---------------------------------------------------------------------------
+async def _robot_at_rest(execution: Any, timeout: float = 15.0) -> None:
+    """Until the measured joints stop changing: 10 readings 20 ms apart within 1e-4 rad (the
+    measurement noise is about 1e-6 rad; a braking robot moves more than that between them)."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout
+    last, still = execution.measured_joints(), 0
+    while still < 10:
+        await asyncio.sleep(0.02)
+        q = execution.measured_joints()
+        still = still + 1 if float(np.max(np.abs(q - last))) < 1e-4 else 0
+        last = q
+        if loop.time() > end:
+            raise ProtocolError(ErrorCode.refused, "the robot did not come to rest")
+
+
 def _ensure(path: str) -> str:
     os.makedirs(path, exist_ok=True)
     return path
