@@ -21,6 +21,7 @@ from server.execution.correction import (
     Verdict,
     corrected_goal,
     decide,
+    limited_step,
     measure,
     pose_distance,
     window_mean,
@@ -176,6 +177,8 @@ def test_no_steps_means_measure_only() -> None:
         {"bound_rad": math.radians(0.1)},
         {"max_steps": -1},
         {"max_steps": 11},
+        {"step_m": 0.0},
+        {"step_rad": -1.0},
     ],
 )
 def test_invalid_configs_are_refused(kw: dict[str, float]) -> None:
@@ -200,3 +203,56 @@ def test_window_mean_averages_the_readings_of_the_window_only() -> None:
         window_mean(samples, 1.0, 0.0, 10, "tool marker")
     with pytest.raises(ValueError, match="min_count"):
         window_mean(samples, 0.0, 1.0, 2, "tool marker")
+
+
+def test_one_move_goes_at_most_one_step_and_the_steps_converge() -> None:
+    cfg = CorrectionConfig(step_m=2e-3, step_rad=math.radians(1.0), bound_m=8e-3)
+    w = World()
+    true_goal_base = tf.invert(w.N_base) @ w.goal_in_N()
+    tcp = true_goal_base @ tf.invert(small(4.8e-3, math.radians(0.4)))  # 4.8 mm off the goal
+    moves = []
+    for _ in range(cfg.max_steps + 1):
+        m = w.measure(tcp @ tf.invert(w.flange_tcp))
+        d = decide(m, len(moves), cfg)
+        if d.verdict is not Verdict.CORRECT:
+            break
+        goal = corrected_goal(tcp, m, cfg)
+        moves.append(pose_distance(tcp, goal))
+        # the move is along the error: the remaining error shrinks by what it made
+        left = pose_distance(true_goal_base, goal)
+        assert left[0] == pytest.approx(max(0.0, m.translation - moves[-1][0]), abs=1e-9)
+        tcp = goal
+    assert d.verdict is Verdict.ON_TARGET, d.message
+    assert len(moves) == 3  # 4.8 mm in steps of 2 mm
+    assert all(t <= cfg.step_m + 1e-12 and a <= cfg.step_rad + 1e-12 for t, a in moves)
+    assert moves[0][0] == pytest.approx(cfg.step_m)
+
+
+def test_the_step_limit_scales_translation_and_rotation_together() -> None:
+    cfg = CorrectionConfig(step_m=1e-3, step_rad=math.radians(0.5))
+    E = tf.rot_axis((0.0, 0.0, 1.0), math.radians(2.0))
+    E[:3, 3] = (1e-3, 0.0, 0.0)
+    move, s = limited_step(E, cfg)
+    assert s == pytest.approx(0.25)  # the rotation limits it
+    t, a = pose_distance(np.eye(4), move)
+    assert t == pytest.approx(0.25e-3) and a == pytest.approx(math.radians(0.5))
+    np.testing.assert_allclose(move[:3, 2], (0.0, 0.0, 1.0), atol=1e-12)  # about the same axis
+    small_error = tf.translation(0.5e-3, 0.0, 0.0)
+    same, s = limited_step(small_error, cfg)
+    assert s == 1.0
+    np.testing.assert_array_equal(same, small_error)
+    assert "this move makes" in decide(_m(3e-3, 0.0), 0, CorrectionConfig()).message  # type: ignore[arg-type]
+
+
+def test_the_service_config_is_validated_and_converted_to_si() -> None:
+    from pydantic import ValidationError
+
+    from server.services.execution import CorrectionServiceConfig
+
+    core = CorrectionServiceConfig(max_step_mm=1.5, max_step_deg=0.5).core()
+    assert core.step_m == pytest.approx(1.5e-3)
+    assert core.step_rad == pytest.approx(math.radians(0.5))
+    assert core.tolerance_m == pytest.approx(0.5e-3) and core.max_steps == 3
+    for bad in ({"bound_mm": 0.4}, {"bound_deg": 0.1}, {"max_step_mm": 0.0}, {"max_steps": 11}):
+        with pytest.raises(ValidationError):
+            CorrectionServiceConfig(**bad)  # type: ignore[arg-type]

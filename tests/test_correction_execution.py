@@ -172,6 +172,10 @@ async def test_a_placement_with_a_poor_robot_registration_is_corrected_onto_the_
     print(f"  bounds {b_trans * 1e3:.2f} mm / {math.degrees(b_rot):.3f} deg ({n} readings)")
     assert after[0] < b_trans and after[1] < b_rot
     assert after[0] < before[0] / 2
+    assert after[0] < 1e-3 and after[1] < math.radians(0.3)  # the target
+    # one move goes at most one step: the 3 mm took more than one
+    cfg = d.services["execution"].config.correction  # type: ignore[attr-defined]
+    assert first["translation_mm"] > cfg.max_step_mm and report["steps"] >= 2
     # the audit log: the correction moves, covered by the plan's confirm
     assert d.store is not None
     audit = await d.store.audit(limit=10000)
@@ -261,3 +265,4 @@ async def test_a_head_moved_mid_approach_stops_the_coil_and_waits_for_the_new_pl
     residual = (report["residual_mm"] * 1e-3, math.radians(report["residual_deg"]))
     b_trans, b_rot = bounds(d, T_MRI_goal, n, residual)
     assert after[0] < b_trans and after[1] < b_rot
+    assert after[0] < 1e-3 and after[1] < math.radians(0.3)

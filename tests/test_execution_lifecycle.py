@@ -422,6 +422,114 @@ def test_unknown_plans_are_our_misuse() -> None:
         life.progress("nope", T0)
 
 
+# -- the correction after a placement's trajectory ----------------------------------------
+def _correcting() -> tuple[PlanLifecycle, lc.Plan, float]:
+    """A plan home -> park, confirmed, executed to its end: ``correcting``."""
+    life = PlanLifecycle(CFG)
+    plan = move()
+    life.preview(plan, SESSION, CLIENT, T0)
+    assert isinstance(confirm(life, plan.plan_id, T0), Confirmed)
+    life.start(plan.plan_id, T0)
+    end = T0 + plan.trajectory.duration
+    a = life.settle(plan.plan_id, end, "the tracker measures")
+    assert (a.what, a.state) == (Event.SETTLE, PlanState.CORRECTING)
+    return life, plan, end
+
+
+def _nudge(q: np.ndarray, by: float = 0.002) -> JointTrajectory:
+    """A small, slow move from ``q``, like a correction."""
+    return plan_joint_move(q, q + by, LIM, 0.05)
+
+
+def test_a_correction_move_is_covered_by_the_plans_confirm_within_its_steps() -> None:
+    life, plan, now = _correcting()
+    pid, park = plan.plan_id, CFG.pose("park")
+    assert life.execution() is not None and life.execution().plan_id == pid  # type: ignore[union-attr]
+    assert life.progress(pid, now + 100).fraction == 1.0  # the trajectory is over
+    life.take_audit()
+    for step in (1, 2):
+        q = park + 0.002 * (step - 1)
+        a = life.correct(
+            pid, _nudge(q), step=step, max_steps=2, inputs=inputs(now, q), now=now, message="m"
+        )
+        assert not isinstance(a, Refusal), a
+        assert (a.what, a.state, a.session, a.client) == (
+            Event.CORRECT,
+            PlanState.CORRECTING,
+            SESSION,
+            CLIENT,
+        )
+    # a third is beyond what the confirm covers: refused, the plan stays correcting
+    q = park + 0.004
+    r = life.correct(pid, _nudge(q), step=3, max_steps=2, inputs=inputs(now, q), now=now)
+    assert isinstance(r, Refusal) and r.code is RefusalCode.CORRECTION_STEPS
+    assert life.status(pid).state is PlanState.CORRECTING
+    assert [x.what for x in life.take_audit()] == [Event.CORRECT, Event.CORRECT, Event.REFUSE]
+    a = life.finish(pid, now + 5, Reason("on_target", "on target: 0.1 mm"))
+    assert (a.state, a.code) == (PlanState.DONE, "on_target") and life.execution() is None
+
+
+@pytest.mark.parametrize(
+    ("name", "code"),
+    [
+        ("lease_lost", RefusalCode.INPUTS_UNHEALTHY),
+        ("marker_lost", RefusalCode.INPUTS_UNHEALTHY),
+        ("no_joints", RefusalCode.INPUTS_UNHEALTHY),
+        ("elsewhere", RefusalCode.START_MISMATCH),
+        ("too_fast", RefusalCode.LIMITS),
+        ("step_zero", RefusalCode.CORRECTION_STEPS),
+    ],
+)
+def test_a_correction_move_is_refused_unless_every_check_holds(
+    name: str, code: RefusalCode
+) -> None:
+    life, plan, now = _correcting()
+    park = CFG.pose("park")
+    traj, step, ins = _nudge(park), 1, inputs(now, park)
+    if name == "lease_lost":
+        ins = inputs(now, park, holder="s-2", generation=GEN + 1)
+    elif name == "marker_lost":
+        ins = replace(ins, tool_marker=None)
+    elif name == "no_joints":
+        ins = replace(ins, fri=replace(ins.fri, measured_q=None))
+    elif name == "elsewhere":
+        ins = inputs(now, park + 0.05)
+    elif name == "too_fast":
+        traj = JointTrajectory(np.array([0.0, 0.001]), np.stack([park, park + 0.05]))
+    elif name == "step_zero":
+        step = 0
+    r = life.correct(plan.plan_id, traj, step=step, max_steps=3, inputs=ins, now=now)
+    assert isinstance(r, Refusal) and r.code is code, r
+    assert r.audit.what is Event.REFUSE and r.audit.state is PlanState.CORRECTING
+    assert life.status(plan.plan_id).state is PlanState.CORRECTING
+
+
+def test_only_a_plan_in_correction_can_be_corrected() -> None:
+    life = PlanLifecycle(CFG)
+    plan = move()
+    life.preview(plan, SESSION, CLIENT, T0)
+    home = CFG.pose("home")
+
+    def attempt(pid: str) -> object:
+        return life.correct(pid, _nudge(home), step=1, max_steps=3, inputs=inputs(T0, home), now=T0)
+
+    r = attempt(plan.plan_id)  # previewed
+    assert isinstance(r, Refusal) and r.code is RefusalCode.WRONG_STATE
+    assert isinstance(confirm(life, plan.plan_id, T0), Confirmed)
+    life.start(plan.plan_id, T0)
+    r = attempt(plan.plan_id)  # executing its trajectory
+    assert isinstance(r, Refusal) and r.code is RefusalCode.WRONG_STATE
+    assert life.status(plan.plan_id).state is PlanState.EXECUTING
+    r = attempt("nope")
+    assert isinstance(r, Refusal) and r.code is RefusalCode.UNKNOWN_PLAN
+
+
+def test_a_stop_during_the_correction_ends_the_plan() -> None:
+    life, plan, now = _correcting()
+    a = life.stop(plan.plan_id, now + 1, Reason("patient_moved", "the head moved"))
+    assert a.state is PlanState.STOPPED and life.execution() is None
+
+
 # -- with the supervisor ---------------------------------------------------------------------
 def test_losing_the_lease_during_execution_stops_motion_until_a_new_confirm() -> None:
     """Lifecycle and supervisor together, as the service drives them."""

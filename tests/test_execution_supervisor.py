@@ -27,6 +27,7 @@ from server.execution.supervisor import (
     FriSnapshot,
     Hold,
     LeaseSnapshot,
+    PatientMotionSnapshot,
     SafetySupervisor,
     Stop,
     SupervisorInputs,
@@ -160,6 +161,8 @@ def test_non_finite_now_is_our_misuse(now: float) -> None:
         {"operator_budget": -1.0},
         {"patient_marker_budget": math.nan},
         {"decision_budget": math.inf},
+        {"patient_motion_tolerance": 0.0},
+        {"patient_rotation_tolerance": math.nan},
         {"future_tolerance": -0.1},
         {"speed_factor": 0.0},
         {"speed_factor": 1.5},
@@ -255,6 +258,34 @@ def test_the_avatar_counts_only_for_plans_that_watch_it() -> None:
     ex = replace(EXEC, watch_avatar=False)
     for m in LOST[Cause.AVATAR].values():
         assert isinstance(SafetySupervisor(CFG).step(m(healthy(execution=ex)), NOW), Allow)
+
+
+def test_a_patient_motion_beyond_tolerance_stops_a_plan_that_follows_the_patient() -> None:
+    """A plan whose goal follows the patient (a TMS placement) stops when the patient marker
+    has left its pose of the plan's making by more than the tolerance, in either figure."""
+    ex = replace(EXEC, watch_patient=True)
+    t, r = CFG.patient_motion_tolerance, CFG.patient_rotation_tolerance
+
+    def step(pm: PatientMotionSnapshot, execution: ExecutionSnapshot = ex) -> object:
+        inputs = replace(healthy(execution=execution), patient_motion=pm)
+        return SafetySupervisor(CFG).step(inputs, NOW)
+
+    for pm in (
+        PatientMotionSnapshot(NOW - 0.016, t * 1.01, 0.0),
+        PatientMotionSnapshot(NOW - 0.016, 0.0, r * 1.01),
+        PatientMotionSnapshot(NOW - 0.016, math.nan, 0.0),  # fails closed
+    ):
+        d = step(pm)
+        assert isinstance(d, Stop) and d.cause is Cause.PATIENT_MOTION and not d.others, pm
+        assert d.reason.code == "patient_moved" and "recomputed" in d.reason.message
+    for pm in (
+        PatientMotionSnapshot(NOW - 0.016, t, r),  # at the tolerance
+        PatientMotionSnapshot(NOW - 0.016, 0.0, None),
+        PatientMotionSnapshot(),  # not measured: the marker's freshness is its own input
+    ):
+        assert isinstance(step(pm), Allow), pm
+    # a plan that does not follow the patient ignores its motion
+    assert isinstance(step(PatientMotionSnapshot(NOW, 1.0, 1.0), EXEC), Allow)
 
 
 # -- budgets at their edges ------------------------------------------------------------------

@@ -18,7 +18,8 @@ frame); what remains is the tracker's noise (averaged down), the hand-eye calibr
 ``flange <- O_tool`` and the patient registration ``O_head <- MRI``.
 
 :func:`decide` turns a measurement into the next step: on target (within the tolerance), a
-correction to the corrected goal (below the bound, steps left), out of bounds (stop: plan
+correction toward the corrected goal (below the bound, steps left; one move goes at most
+``step_m`` and turns at most ``step_rad``, :func:`limited_step`), out of bounds (stop: plan
 again), or steps exhausted. Pure: numpy in, frozen results out, no clock.
 """
 
@@ -31,6 +32,7 @@ from enum import StrEnum
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 from server import transforms as tf
 from server.calibration.averaging import PoseAverage, average_poses, rotation_angles
@@ -51,9 +53,11 @@ class CorrectionConfig:
     bound_m: float = 5e-3
     bound_rad: float = math.radians(2.0)
     max_steps: int = 3
+    step_m: float = 2e-3  # one correction move goes at most this far ...
+    step_rad: float = math.radians(1.0)  # ... and turns at most this much (toward the goal)
 
     def __post_init__(self) -> None:
-        for name in ("tolerance_m", "tolerance_rad", "bound_m", "bound_rad"):
+        for name in ("tolerance_m", "tolerance_rad", "bound_m", "bound_rad", "step_m", "step_rad"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
@@ -155,10 +159,35 @@ def measure(
     return Measurement(tool, goal, E, d, a, readings, patient_readings)
 
 
-def corrected_goal(T_base_tcp_now: Array, m: Measurement) -> Array:
+def limited_step(error: Array, config: CorrectionConfig) -> tuple[Array, float]:
+    """The part of ``error`` (a small pose) one correction move makes: all of it, or the
+    fraction ``s`` of its translation and of its rotation (about the same axis) that keeps the
+    move within ``step_m`` and ``step_rad``. Returns (the move, s)."""
+    E = tf.validate(error, "error")
+    t = E[:3, 3]
+    rv = Rotation.from_matrix(E[:3, :3]).as_rotvec()
+    d, a = float(np.linalg.norm(t)), float(np.linalg.norm(rv))
+    s = 1.0
+    if d > config.step_m:
+        s = config.step_m / d
+    if a > config.step_rad:
+        s = min(s, config.step_rad / a)
+    if s >= 1.0:
+        return E.copy(), 1.0
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(s * rv).as_matrix()
+    out[:3, 3] = s * t
+    return out, s
+
+
+def corrected_goal(
+    T_base_tcp_now: Array, m: Measurement, config: CorrectionConfig | None = None
+) -> Array:
     """The TCP goal in robot_base: where the robot puts its TCP now, moved by the measured error
-    in its own TCP frame (the base registration cancels)."""
-    T = tf.validate(T_base_tcp_now, "robot_base <- tcp") @ m.error
+    in its own TCP frame (the base registration cancels); with ``config``, by at most one step of
+    it (:func:`limited_step`)."""
+    E = m.error if config is None else limited_step(m.error, config)[0]
+    T = tf.validate(T_base_tcp_now, "robot_base <- tcp") @ E
     # re-orthonormalise: the product of validated transforms drifts at rounding level only
     U, _, Vt = np.linalg.svd(T[:3, :3])
     T[:3, :3] = U @ Vt
@@ -193,9 +222,15 @@ def decide(m: Measurement, steps_done: int, config: CorrectionConfig) -> Decisio
             f"the tracker measures {figures} from the goal after {steps_done} corrections "
             f"(tolerance {tol}, at most {c.max_steps} steps)",
         )
+    _, s = limited_step(m.error, c)
+    part = "" if s >= 1.0 else f"; this move makes {s:.0%} of it (at most {_step(c)} a move)"
     return Decision(
         Verdict.CORRECT,
         "correcting",
         f"correction {steps_done + 1}/{c.max_steps}: the tracker measures {figures} "
-        f"(tolerance {tol})",
+        f"(tolerance {tol}){part}",
     )
+
+
+def _step(c: CorrectionConfig) -> str:
+    return f"{c.step_m * 1e3:.1f} mm / {math.degrees(c.step_rad):.1f} deg"

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from devices.iiwa.messages import Quality, SafetyState, SessionState
 from protocol.errors import ErrorCode, ProtocolError
@@ -144,11 +144,23 @@ class CorrectionServiceConfig(BaseModel):
     bound_mm: float = Field(default=5.0, gt=0.0, le=20.0, description="above: stop, plan again")
     bound_deg: float = Field(default=2.0, gt=0.0, le=10.0)
     max_steps: int = Field(default=3, ge=0, le=10, description="correction moves at most")
+    max_step_mm: float = Field(
+        default=2.0, gt=0.0, le=10.0, description="one correction move goes at most this far"
+    )
+    max_step_deg: float = Field(default=1.0, gt=0.0, le=5.0, description="and turns this much")
     settle_s: float = Field(default=0.2, ge=0.0, le=5.0, description="rest before measuring")
     window_s: float = Field(default=0.5, gt=0.0, le=5.0, description="readings averaged")
     min_readings: int = Field(default=10, ge=3, le=10_000, description="per marker, in window")
     speed_factor: float = Field(default=0.05, gt=0.0, le=0.5, description="of the limits")
     move_timeout_s: float = Field(default=30.0, gt=0.0, le=300.0)
+
+    @model_validator(mode="after")
+    def _bounds_above_tolerances(self) -> CorrectionServiceConfig:
+        if self.bound_mm <= self.tolerance_mm or self.bound_deg <= self.tolerance_deg:
+            raise ValueError(
+                "the correction's bound_mm/bound_deg must exceed tolerance_mm/tolerance_deg"
+            )
+        return self
 
     def core(self) -> CorrectionConfig:
         return CorrectionConfig(
@@ -157,6 +169,8 @@ class CorrectionServiceConfig(BaseModel):
             bound_m=self.bound_mm * 1e-3,
             bound_rad=math.radians(self.bound_deg),
             max_steps=self.max_steps,
+            step_m=self.max_step_mm * 1e-3,
+            step_rad=math.radians(self.max_step_deg),
         )
 
 
@@ -377,15 +391,19 @@ class ExecutionService(Service):
         st = self._iiwa.latest() if self._iiwa is not None else None
         if st is not None:
             s = st.snapshot
+            # the measurement stamp as seen from ``now`` (taken before this call): its age at
+            # the read is at least its age at ``now``, so a thread switch between the two can
+            # only age the state, never stamp it in the future
+            stamp = min(st.stamp, now - st.age)
             fri = FriSnapshot(
-                stamp=st.stamp,
+                stamp=stamp,
                 session_state=_enum(SessionState, s.session_state),
                 quality=_enum(Quality, s.quality),
                 safety_state=None if s.safety_state is None else _enum(SafetyState, s.safety_state),
                 measured_q=np.asarray(s.q, dtype=np.float64),
             )
             dev = 0.0 if s.commanded_q is None else float(np.max(np.abs(s.commanded_q - s.q)))
-            deviation = DeviationSnapshot(stamp=st.stamp, joint=dev)
+            deviation = DeviationSnapshot(stamp=stamp, joint=dev)
         return SupervisorInputs(
             lease=lease_snap,
             execution=active,
@@ -743,7 +761,7 @@ class ExecutionService(Service):
 
                 q = np.asarray(st.snapshot.q, dtype=np.float64).copy()
                 T_now = forward_kinematics(q) @ target.T_flange_tcp
-                goal = corrected_goal(T_now, m)
+                goal = corrected_goal(T_now, m, self.correction)
                 report.state = "correcting"
                 self._publish_progress(plan_id, ctx.clock())
                 assert spec.plan_move is not None

@@ -1217,7 +1217,9 @@ class PlanningService(Service):
         if owned is None:
             raise ProtocolError(ErrorCode.refused, f"plan {plan_id}'s scene is no longer kept")
         cfg = self._execution().config.correction
-        contact = cfg.bound_mm * 1e-3 + self.config.margins.contact_tolerance
+        # the whole move stays within one step of its goal, the start within the bound
+        reach = max(cfg.bound_mm, cfg.max_step_mm) * 1e-3
+        contact = reach + self.config.margins.contact_tolerance
         pool = await self._pool()
         try:
             traj = await self._pool_run(
