@@ -241,6 +241,12 @@ class ExecutionMessage(TopicSample):
     )
 
 
+def _execution_before_1_12(msg: TopicSample) -> TopicSample:
+    """A subscriber older than 1.12 gets no correction report."""
+    assert isinstance(msg, ExecutionMessage)
+    return msg if msg.correction is None else msg.model_copy(update={"correction": None})
+
+
 # -- target, instrument_preview (1.7): navigation; the models live with their family ------------
 from protocol.navigation import InstrumentPreviewMessage, TargetMessage  # noqa: E402
 
@@ -488,7 +494,14 @@ TOPICS: dict[str, Topic] = {
         Topic("tracking", TrackingMessage, "latest", 1, description="NDI tool poses"),
         Topic("robot_state", RobotStateMessage, "latest", 2, description="iiwa state"),
         Topic("clicker", ClickerMessage, "reliable", 3, description="clicker events"),
-        Topic("execution", ExecutionMessage, "reliable", 5, description="plan states, progress"),
+        Topic(
+            "execution",
+            ExecutionMessage,
+            "reliable",
+            5,
+            description="plan states, progress",
+            legacy=Legacy(12, _execution_before_1_12),
+        ),
         Topic("target", TargetMessage, "latest", 7, description="clicker ray hit and target"),
         Topic(
             "instrument_preview",

@@ -218,6 +218,18 @@ class ExecutionEnded(PipelineEvent):
     client: str = ""
 
 
+@dataclass(frozen=True)
+class PatientMovedAtTarget(PipelineEvent):
+    """After a TMS placement ended ``done`` with the instrument at its target, the patient
+    marker moved beyond the patient motion tolerance (the target must be recomputed)."""
+
+    plan_id: str
+    session: str  # who confirmed the placement
+    message: str
+    translation: float  # m, the marker from its pose at the end of the placement
+    rotation: float  # rad
+
+
 E = TypeVar("E", bound=DeviceEvent)
 Handler = Callable[[Any], None]
 

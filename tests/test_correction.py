@@ -256,3 +256,24 @@ def test_the_service_config_is_validated_and_converted_to_si() -> None:
     for bad in ({"bound_mm": 0.4}, {"bound_deg": 0.1}, {"max_step_mm": 0.0}, {"max_steps": 11}):
         with pytest.raises(ValidationError):
             CorrectionServiceConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_subscribers_before_1_12_get_no_correction_report() -> None:
+    from protocol.topics import TOPICS, CorrectionReport, ExecutionMessage
+
+    topic = TOPICS["execution"]
+    msg = ExecutionMessage(
+        stamp=1.0,
+        plan_id="abcdef0123456789",
+        state="executing",
+        fraction=1.0,
+        time_left_s=0.0,
+        correction=CorrectionReport(state="measuring", max_steps=3),
+    )
+    assert topic.shape_for(11) and not topic.shape_for(12)
+    assert topic.legacy is not None
+    old = topic.legacy.convert(msg)
+    assert isinstance(old, ExecutionMessage) and old.correction is None
+    assert old.model_copy(update={"correction": msg.correction}) == msg
+    plain = msg.model_copy(update={"correction": None})
+    assert topic.legacy.convert(plain) is plain

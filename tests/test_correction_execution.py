@@ -266,3 +266,74 @@ async def test_a_head_moved_mid_approach_stops_the_coil_and_waits_for_the_new_pl
     b_trans, b_rot = bounds(d, T_MRI_goal, n, residual)
     assert after[0] < b_trans and after[1] < b_rot
     assert after[0] < 1e-3 and after[1] < math.radians(0.3)
+
+
+async def test_a_head_moved_after_the_coil_reached_its_target_is_previewed_again(
+    daemon: Daemon,
+) -> None:
+    d = daemon
+    w = d.world
+    assert w is not None
+    ex = d.services["execution"]
+    previews: list[dict[str, Any]] = []
+    headset = rig.Headset()
+    async with rig.operator(d.port) as op:
+        op.on("trajectory_preview", previews.append)
+        await motion.take_lease(op)
+        await op.subscribe("execution")
+        stream = asyncio.ensure_future(headset.run(op))
+        try:
+            start = SimWorld.default().joint_positions()
+            away = await motion.move_to(op, joints=[float(v) for v in start])
+            await confirm_when_ready(d, op, away)
+            assert (await motion.follow(op, away["plan_id"], timeout=120.0))["state"] == "done"
+            await op.request({"type": "set_target", "name": TARGET}, timeout=30.0)
+            T_MRI_goal = np.asarray(d.frames.get("MRI", "instrument_target").T)
+            preview = await placement(d, op)
+            plan_id = preview["plan_id"]
+            await confirm_when_ready(d, op, preview)
+            final = await motion.follow(op, plan_id, timeout=180.0)
+            assert final["state"] == "done", final
+            q_done = await rig.at_rest(lambda: sim_q(d))
+            previews.clear()
+            # the coil rests on the head; the head moves 3 mm away along the coil's axis
+            G = w.T_N_MRI() @ T_MRI_goal
+            w.set_patient_pose(tf.translation(*(3e-3 * G[:3, 2])) @ w.T_N_O_head)
+
+            def announced() -> bool:
+                return any(
+                    a.get("code") == "patient_moved" and f"after plan {plan_id}" in a["message"]
+                    for a in op.alerts
+                )
+
+            await until(announced, 120.0, "the re-target announcement")
+            alert = next(
+                a
+                for a in op.alerts
+                if a.get("code") == "patient_moved" and f"after plan {plan_id}" in a["message"]
+            )
+            await until(lambda: bool(previews), 10.0, "the new plan's preview")
+            new = previews[-1]
+            assert new["plan_id"] != plan_id and new["plan_id"] in alert["message"], alert
+            assert new.get("reply_to") is None
+            # nothing moved, and nothing moves until the operator confirms
+            await asyncio.sleep(1.0)
+            np.testing.assert_allclose(sim_q(d), q_done, atol=1e-6)
+            assert ex.plan_state(new["plan_id"]).value == "previewed"  # type: ignore[attr-defined]
+            goal = true_goal(d, T_MRI_goal)
+            assert errors(goal, true_tcp(d, q_done))[0] > 2e-3  # the coil is off the new target
+            await confirm_when_ready(d, op, new)
+            done = await motion.follow(op, new["plan_id"], timeout=180.0)
+            q = await rig.at_rest(lambda: sim_q(d))
+        finally:
+            headset.running = False
+            await stream
+    assert done["state"] == "done", done
+    after = errors(goal, true_tcp(d, q))
+    print(f"\n{alert['message']}\n  {done['code']}: {done['message']}")
+    assert after[0] < 1e-3 and after[1] < math.radians(0.3)
+    # the audit log has the motion at the target
+    assert d.store is not None
+    audit = await d.store.audit(limit=10000)
+    rows = [a for a in audit if a.what == f"patient moved at target plan {plan_id}"]
+    assert len(rows) == 1 and rows[0].detail["translation_mm"] > 2.0

@@ -84,6 +84,7 @@ class Measurement:
     rotation: float  # rad, E's rotation angle
     readings: int  # tool marker readings averaged (the patient's: ``patient_readings``)
     patient_readings: int
+    patient_marker: Array  # (4, 4) N <- O_head the goal was measured with
 
     def describe(self) -> str:
         return f"{self.translation * 1e3:.2f} mm / {math.degrees(self.rotation):.2f} deg"
@@ -149,14 +150,15 @@ def measure(
         @ tf.invert(tf.validate(T_flange_tool_marker, "flange <- O_tool"))
         @ tf.validate(target.T_flange_tcp, "flange <- tcp")
     )
+    head = tf.validate(T_N_patient_marker, "N <- O_head")
     goal = (
-        tf.validate(T_N_patient_marker, "N <- O_head")
+        head
         @ tf.validate(T_patient_MRI, "O_head <- MRI")
         @ tf.validate(target.T_MRI_goal, "MRI <- instrument_target")
     )
     E = tf.invert(tool) @ goal
     d, a = pose_distance(np.eye(4), E)
-    return Measurement(tool, goal, E, d, a, readings, patient_readings)
+    return Measurement(tool, goal, E, d, a, readings, patient_readings, head.copy())
 
 
 def limited_step(error: Array, config: CorrectionConfig) -> tuple[Array, float]:

@@ -260,6 +260,7 @@ class PlanStatus:
     ended_at: float | None
     code: str  # of the last event
     reason: str
+    session: str = ""  # who previewed it, then who confirmed it
 
 
 @dataclass(frozen=True)
@@ -302,6 +303,7 @@ class _Record:
             self.ended_at,
             self.code,
             self.reason,
+            self.session,
         )
 
 

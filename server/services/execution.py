@@ -60,6 +60,7 @@ from server.events import (
     ExecutionConfirmed,
     ExecutionEnded,
     MarkerLost,
+    PatientMovedAtTarget,
     PreviewReady,
 )
 from server.execution import (
@@ -174,6 +175,15 @@ class CorrectionServiceConfig(BaseModel):
         )
 
 
+@dataclass(frozen=True, eq=False)
+class _Hold:
+    """A done TMS placement: its instrument rests at the target; the head is watched."""
+
+    plan_id: str
+    session: str  # who confirmed it
+    reference: np.ndarray  # N <- O_head when it reached the target
+
+
 @dataclass
 class _Report:
     """A placement's correction as it goes (the wire's ``CorrectionReport``)."""
@@ -184,6 +194,7 @@ class _Report:
     measurements: list[tuple[int, float, float]] = field(default_factory=list)  # step, m, rad
     reason: str = ""
     final_q: np.ndarray | None = None  # where the last correction move ended
+    patient: np.ndarray | None = None  # N <- O_head of the last measurement
 
     def wire(self) -> CorrectionReport:
         last = self.measurements[-1] if self.measurements else None
@@ -291,7 +302,8 @@ class ExecutionService(Service):
         self.reports: dict[str, _Report] = {}  # plan id -> its correction (the last 16 plans)
         self._correcting: asyncio.Task[None] | None = None
         self._move_done: asyncio.Future[str] | None = None
-        self._patient: tuple[str, float, PatientMotionSnapshot] | None = None  # plan, stamp, it
+        self._patient: tuple[str, float, PatientMotionSnapshot] | None = None  # key, stamp, it
+        self._hold: _Hold | None = None  # a done TMS placement whose head is still watched
 
     def __repr__(self) -> str:
         return f"<ExecutionService {self.supervisor!r} executing={self._executing}>"
@@ -416,20 +428,24 @@ class ExecutionService(Service):
         )
 
     def _patient_motion(self, plan_id: str | None, now: float) -> PatientMotionSnapshot:
-        """The patient marker against ``plan_id``'s reference: the mean of its readings of the
-        last ``patient_window_s`` (fresh within the marker's budget), at most once a reading."""
+        """The patient marker against ``plan_id``'s reference (see :meth:`_head_motion`)."""
         if plan_id is None:
             return PatientMotionSnapshot()
         try:
             ref = self.lifecycle.plan(plan_id).patient_reference
         except UnknownPlan:
             return PatientMotionSnapshot()
+        return PatientMotionSnapshot() if ref is None else self._head_motion(plan_id, ref, now)
+
+    def _head_motion(self, key: str, ref: np.ndarray, now: float) -> PatientMotionSnapshot:
+        """The patient marker against ``ref``: the mean of its readings of the last
+        ``patient_window_s`` (fresh within the marker's budget), at most once a reading."""
         ctx = self._ctx
-        e = None if ref is None or ctx is None else ctx.frames.edge("N", "O_head")
-        if e is None or ref is None or ctx is None:
+        e = None if ctx is None else ctx.frames.edge("N", "O_head")
+        if e is None or ctx is None:
             return PatientMotionSnapshot()
         cached = self._patient
-        if cached is not None and cached[0] == plan_id and cached[1] == e.stamp:
+        if cached is not None and cached[0] == key and cached[1] == e.stamp:
             return cached[2]
         start = max(e.stamp - self.config.patient_window_s, now - self.core.patient_marker_budget)
         Ts = [x.T for x in ctx.frames.history("N", "O_head") if x.stamp >= start]
@@ -440,8 +456,61 @@ class ExecutionService(Service):
         mean = average_poses(np.array(Ts), reject_k=None).T
         d, a = pose_distance(ref, mean)
         snap = PatientMotionSnapshot(stamp=e.stamp, translation=d, rotation=a)
-        self._patient = (plan_id, e.stamp, snap)
+        self._patient = (key, e.stamp, snap)
         return snap
+
+    # -- the patient after a TMS placement --------------------------------------------------------
+    def _watch_hold(self, now: float) -> None:
+        """The instrument rests at the target of a done TMS placement: when the patient marker
+        leaves its pose of the placement's end by more than the patient motion tolerance, tell
+        the bus (the planning service re-targets; nothing moves without a new confirm)."""
+        hold, ctx = self._hold, self._ctx
+        if hold is None or ctx is None:
+            return
+        h = ctx.lease.holder
+        if h is None or h.session_id != hold.session:
+            self._hold = None  # its operator no longer holds the lease: nobody to ask
+            ctx.log.info("execution: no more head watch after %s: the lease changed", hold.plan_id)
+            return
+        snap = self._head_motion(f"hold-{hold.plan_id}", hold.reference, now)
+        if snap.translation is None:
+            return
+        c = self.core
+        rot = 0.0 if snap.rotation is None else snap.rotation
+        if snap.translation <= c.patient_motion_tolerance and rot <= c.patient_rotation_tolerance:
+            return
+        self._hold = None
+        message = (
+            f"the patient marker moved {snap.translation * 1e3:.1f} mm / {math.degrees(rot):.2f} "
+            f"deg since plan {hold.plan_id} reached its target (tolerance "
+            f"{c.patient_motion_tolerance * 1e3:.1f} mm / "
+            f"{math.degrees(c.patient_rotation_tolerance):.1f} deg): the target is recomputed"
+        )
+        ctx.log.warning("execution: %s", message)
+        self._spawn(
+            ctx.store.append_audit(
+                who="ramsd",
+                session=hold.session,
+                client="",
+                what=f"patient moved at target plan {hold.plan_id}",
+                result="patient_moved",
+                detail={
+                    "translation_mm": snap.translation * 1e3,
+                    "rotation_deg": math.degrees(rot),
+                    "message": message,
+                },
+            )
+        )
+        ctx.events.emit(
+            PatientMovedAtTarget(
+                now,
+                plan_id=hold.plan_id,
+                session=hold.session,
+                message=message,
+                translation=snap.translation,
+                rotation=rot,
+            )
+        )
 
     # -- the operator watch --------------------------------------------------------------------
     def _avatar_snapshot(self, plan_id: str | None = None) -> AvatarSnapshot:
@@ -610,6 +679,7 @@ class ExecutionService(Service):
         decision = self.supervisor.step(self.inputs(now), now)
         plan = self._executing
         if plan is None:
+            self._watch_hold(now)
             return
         if isinstance(decision, Stop):
             self._end(plan, "stop", decision.reason)
@@ -652,6 +722,7 @@ class ExecutionService(Service):
         self._move_done = None
         if how == "finish":
             self.lifecycle.finish(plan_id, now, reason)
+            self._hold_at_target(plan_id)
         else:
             assert reason is not None
             if self._iiwa is not None:
@@ -711,6 +782,20 @@ class ExecutionService(Service):
             self._correct(plan_id, spec.target, spec, report), name=f"correction-{plan_id}"
         )
 
+    def _hold_at_target(self, plan_id: str) -> None:
+        """A placement whose goal follows the patient ended done: keep watching the head, from
+        the pose the last correction measured the goal with (else the plan's reference)."""
+        try:
+            plan = self.lifecycle.plan(plan_id)
+            st = self.lifecycle.status(plan_id)
+        except UnknownPlan:
+            return
+        if plan.patient_reference is None or st.state is not PlanState.DONE:
+            return
+        r = self.reports.get(plan_id)
+        ref = plan.patient_reference if r is None or r.patient is None else r.patient
+        self._hold = _Hold(plan_id, st.session, np.array(ref, dtype=np.float64))
+
     def _keep_reports(self) -> None:
         while len(self.reports) > 16:
             self.reports.pop(next(iter(self.reports)))
@@ -737,6 +822,7 @@ class ExecutionService(Service):
                     self._end(plan_id, "finish", Reason(code, f"no correction: {m}"))
                     return
                 report.measurements.append((report.steps, m.translation, m.rotation))
+                report.patient = m.patient_marker
                 d = decide(m, report.steps, self.correction)
                 report.reason = d.message
                 self._audit_note(plan_id, "measure", d.code, d.message, m)
@@ -971,6 +1057,7 @@ class ExecutionService(Service):
         sent with its first ``execution`` sample."""
         assert self._ctx is not None
         now = self._ctx.clock()
+        self._hold = None  # a new preview: the operator moves on from the last placement
         self.lifecycle.preview(plan, session_id, client, now)
         self._revalidate = {plan.plan_id: revalidate} if revalidate is not None else {}
         keep = {k: v for k, v in self._corrections.items() if k == self._executing}

@@ -643,9 +643,12 @@ class PlanningService(Service):
         )
         ctx.register(EditWaypoint, self._on_edit, Rule.lease_holder, since_minor=PLANNING_MINOR)
         ctx.register(CancelPlan, self._on_cancel, Rule.lease_holder, since_minor=PLANNING_MINOR)
-        from server.events import ExecutionEnded
+        from server.events import ExecutionEnded, PatientMovedAtTarget
 
-        self._unsubscribe = [ctx.events.subscribe(ExecutionEnded, self._on_ended)]
+        self._unsubscribe = [
+            ctx.events.subscribe(ExecutionEnded, self._on_ended),
+            ctx.events.subscribe(PatientMovedAtTarget, self._on_moved_at_target),
+        ]
         execution = ctx.service("execution")
         robot = execution is not None and execution.status().ok
         if self.config.warm_up and robot:  # without a robot nothing can be planned
@@ -1243,18 +1246,29 @@ class PlanningService(Service):
         owned = self._owned.get(ev.plan_id)
         if ev.code != "patient_moved" or owned is None or owned.goal is None:
             return
+        self._start_retarget(ev.plan_id, owned, ev.message, "during")
+
+    def _on_moved_at_target(self, ev: Any) -> None:
+        """The head moved after a TMS placement reached its target: plan to the new target."""
+        owned = self._owned.get(ev.plan_id)
+        if owned is None or owned.goal is None:
+            return
+        self._start_retarget(ev.plan_id, owned, ev.message, "after")
+
+    def _start_retarget(self, plan_id: str, owned: _Owned, moved: str, when: str) -> None:
         if not self.config.retarget:
             return
         if self._retarget is not None and not self._retarget.done():
             self._retarget.cancel()
         self._retarget = asyncio.create_task(
-            self._retarget_plan(ev.plan_id, owned, ev.message), name="planning-retarget"
+            self._retarget_plan(plan_id, owned, moved, when), name="planning-retarget"
         )
 
-    async def _retarget_plan(self, old: str, owned: _Owned, moved: str) -> None:
-        """After the robot has braked to rest: a new plan from where it stands to the goal the
-        moved head gives (the target is in MRI), previewed and announced to the operator who
-        confirmed the stopped one; nothing moves until that operator confirms it."""
+    async def _retarget_plan(self, old: str, owned: _Owned, moved: str, when: str) -> None:
+        """Once the robot is at rest: a new plan from where it stands to the goal the moved
+        head gives (the target is in MRI), previewed and announced to the operator who
+        confirmed plan ``old`` (the patient moved ``when`` it: during or after); nothing moves
+        until that operator confirms it."""
         ctx = self._ctx
         assert ctx is not None and owned.goal is not None
         try:
@@ -1296,7 +1310,7 @@ class PlanningService(Service):
             self._tell(
                 "warning",
                 "patient_moved",
-                f"the patient moved during plan {old}; no plan to the recomputed target "
+                f"the patient moved {when} plan {old}; no plan to the recomputed target "
                 f"({text}): plan again",
             )
             return
@@ -1308,7 +1322,7 @@ class PlanningService(Service):
         def why(plan_id: str) -> Reason:
             return Reason(
                 "patient_moved",
-                f"the patient moved during plan {old} ({moved}); plan {plan_id} goes to the "
+                f"the patient moved {when} plan {old} ({moved}); plan {plan_id} goes to the "
                 f"recomputed target: preview it, and confirm it to move",
             )
 
