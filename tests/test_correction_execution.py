@@ -337,3 +337,49 @@ async def test_a_head_moved_after_the_coil_reached_its_target_is_previewed_again
     audit = await d.store.audit(limit=10000)
     rows = [a for a in audit if a.what == f"patient moved at target plan {plan_id}"]
     assert len(rows) == 1 and rows[0].detail["translation_mm"] > 2.0
+
+
+async def test_an_error_beyond_the_bound_is_not_corrected_and_stops_the_plan(
+    daemon: Daemon,
+) -> None:
+    """A robot registration 8 mm off (the bound is 5 mm): the tracker sees it, nothing moves."""
+    d = daemon
+    w = d.world
+    assert w is not None
+    headset = rig.Headset()
+    async with rig.operator(d.port) as op:
+        await motion.take_lease(op)
+        await op.subscribe("execution")
+        stream = asyncio.ensure_future(headset.run(op))
+        try:
+            start = SimWorld.default().joint_positions()
+            away = await motion.move_to(op, joints=[float(v) for v in start])
+            await confirm_when_ready(d, op, away)
+            assert (await motion.follow(op, away["plan_id"], timeout=120.0))["state"] == "done"
+            await op.request({"type": "set_target", "name": TARGET}, timeout=30.0)
+            T_MRI_goal = np.asarray(d.frames.get("MRI", "instrument_target").T)
+            # the registration puts the coil 8 mm short of the goal, out along its axis
+            G = w.T_N_MRI() @ T_MRI_goal
+            P = tf.translation(*(8e-3 * G[:3, 2]))
+            d.frames.set("N", "robot_base", P @ w.T_N_robot_base, source="test", static=True)
+            preview = await placement(d, op)
+            plan_id = preview["plan_id"]
+            await confirm_when_ready(d, op, preview)
+            final = await motion.follow(op, plan_id, timeout=180.0)
+            q = await rig.at_rest(lambda: sim_q(d))
+        finally:
+            headset.running = False
+            await stream
+            d.frames.set("N", "robot_base", w.T_N_robot_base, source="test", static=True)
+    assert final["state"] == "stopped", final
+    assert final["code"] == "correction_out_of_bounds", final
+    report = final["correction"]
+    assert report["state"] == "out_of_bounds" and report["steps"] == 0
+    assert report["residual_mm"] == pytest.approx(8.0, abs=1.0)
+    assert any(a.get("code") == "correction_out_of_bounds" for a in op.alerts)
+    # the robot stayed where the trajectory ended: no correction move
+    plan = d.services["execution"].lifecycle.plan(plan_id)  # type: ignore[attr-defined]
+    np.testing.assert_allclose(q, plan.trajectory.positions[-1], atol=2e-3)
+    assert d.store is not None
+    audit = await d.store.audit(limit=10000)
+    assert not [a for a in audit if a.what == f"correct plan {plan_id}"]
