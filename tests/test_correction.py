@@ -21,6 +21,7 @@ from server.execution.correction import (
     Verdict,
     corrected_goal,
     decide,
+    head_motion,
     limited_step,
     measure,
     pose_distance,
@@ -277,3 +278,17 @@ def test_subscribers_before_1_12_get_no_correction_report() -> None:
     assert old.model_copy(update={"correction": msg.correction}) == msg
     plain = msg.model_copy(update={"correction": None})
     assert topic.legacy.convert(plain) is plain
+
+
+def test_the_head_motion_is_measured_where_the_goal_is() -> None:
+    ref = random_pose()
+    goal = np.array([0.02, -0.05, 0.12])  # in the marker's frame, 13 cm away
+    turned = ref @ tf.rot_axis((1.0, 0.0, 0.0), math.radians(1.0))  # about the marker
+    d, a = head_motion(ref, turned)
+    assert d < 1e-12 and a == pytest.approx(math.radians(1.0))
+    d, a = head_motion(ref, turned, goal)
+    lever = math.hypot(goal[1], goal[2])  # the goal's distance from the axis
+    assert d == pytest.approx(2 * lever * math.sin(math.radians(0.5)))
+    shifted = tf.translation(0.003, 0.0, 0.0) @ ref
+    assert head_motion(ref, shifted, goal)[0] == pytest.approx(0.003)
+    assert head_motion(ref, shifted)[0] == pytest.approx(0.003)

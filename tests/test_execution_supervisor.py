@@ -278,6 +278,9 @@ def test_a_patient_motion_beyond_tolerance_stops_a_plan_that_follows_the_patient
         d = step(pm)
         assert isinstance(d, Stop) and d.cause is Cause.PATIENT_MOTION and not d.others, pm
         assert d.reason.code == "patient_moved" and "recomputed" in d.reason.message
+        assert "patient marker moved" in d.reason.message
+    d = step(PatientMotionSnapshot(NOW - 0.016, t * 2, 0.0, at_target=True))
+    assert isinstance(d, Stop) and "the target on the head moved" in d.reason.message
     for pm in (
         PatientMotionSnapshot(NOW - 0.016, t, r),  # at the tolerance
         PatientMotionSnapshot(NOW - 0.016, 0.0, None),

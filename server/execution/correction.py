@@ -111,6 +111,18 @@ def pose_distance(A: Array, B: Array) -> tuple[float, float]:
     return d, float(rotation_angles(R[None], np.eye(3))[0])
 
 
+def head_motion(T_ref: Array, T_now: Array, point: Array | None = None) -> tuple[float, float]:
+    """How far the patient moved from ``T_ref`` to ``T_now`` (both ``N <- O_head``): (the
+    translation of ``point``, given in the marker's frame, e.g. the goal on the head, else of
+    the marker's origin, m; the marker's rotation, rad)."""
+    d, a = pose_distance(T_ref, T_now)
+    if point is not None:
+        p = np.asarray(point, dtype=np.float64).reshape(3)
+        A, B = np.asarray(T_ref), np.asarray(T_now)
+        d = float(np.linalg.norm((A[:3, :3] - B[:3, :3]) @ p + A[:3, 3] - B[:3, 3]))
+    return d, a
+
+
 def window_mean(
     samples: Sequence[tuple[float, Array]],
     start: float,

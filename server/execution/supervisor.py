@@ -94,8 +94,9 @@ class PatientMotionSnapshot:
     latest readings against the plan's reference); None: not measured (no fresh reading)."""
 
     stamp: float | None = None
-    translation: float | None = None  # m
+    translation: float | None = None  # m, of the plan's goal on the head (else of the marker)
     rotation: float | None = None  # rad
+    at_target: bool = False  # ``translation`` is the goal's (not the marker's)
 
 
 @dataclass(frozen=True, eq=False)
@@ -302,7 +303,8 @@ def assess(inputs: SupervisorInputs, config: ExecutionConfig, now: float) -> tup
             fail(
                 Cause.PATIENT_MOTION,
                 "patient_moved",
-                f"the patient marker moved {pm.translation * 1e3:.1f} mm / "
+                f"{'the target on the head' if pm.at_target else 'the patient marker'} moved "
+                f"{pm.translation * 1e3:.1f} mm / "
                 f"{math.degrees(rot):.2f} deg since the plan was made (tolerance "
                 f"{c.patient_motion_tolerance * 1e3:.1f} mm / "
                 f"{math.degrees(c.patient_rotation_tolerance):.1f} deg): the target is recomputed",

@@ -90,8 +90,8 @@ from server.execution.correction import (
     Verdict,
     corrected_goal,
     decide,
+    head_motion,
     measure,
-    pose_distance,
     window_mean,
 )
 from server.execution.lifecycle import Refusal, UnknownPlan
@@ -182,6 +182,7 @@ class _Hold:
     plan_id: str
     session: str  # who confirmed it
     reference: np.ndarray  # N <- O_head when it reached the target
+    point: np.ndarray | None = None  # the goal in O_head (its motion is measured), if known
 
 
 @dataclass
@@ -435,11 +436,27 @@ class ExecutionService(Service):
             ref = self.lifecycle.plan(plan_id).patient_reference
         except UnknownPlan:
             return PatientMotionSnapshot()
-        return PatientMotionSnapshot() if ref is None else self._head_motion(plan_id, ref, now)
+        if ref is None:
+            return PatientMotionSnapshot()
+        return self._head_motion(plan_id, ref, now, self._goal_point(plan_id))
 
-    def _head_motion(self, key: str, ref: np.ndarray, now: float) -> PatientMotionSnapshot:
+    def _goal_point(self, plan_id: str) -> np.ndarray | None:
+        """The goal of a placement to the navigation target in the patient marker's frame
+        (``O_head <- MRI`` times the goal in MRI); None without the registration."""
+        spec = self._corrections.get(plan_id)
+        ctx = self._ctx
+        if spec is None or spec.target is None or ctx is None:
+            return None
+        reg = _static(ctx, "O_head", "MRI")
+        return None if reg is None else (reg @ spec.target.T_MRI_goal)[:3, 3].copy()
+
+    def _head_motion(
+        self, key: str, ref: np.ndarray, now: float, point: np.ndarray | None = None
+    ) -> PatientMotionSnapshot:
         """The patient marker against ``ref``: the mean of its readings of the last
-        ``patient_window_s`` (fresh within the marker's budget), at most once a reading."""
+        ``patient_window_s`` (fresh within the marker's budget), at most once a reading. The
+        translation is that of ``point`` (in the marker's frame: the goal, which moves further
+        than the marker when the head turns) when given, else of the marker itself."""
         ctx = self._ctx
         e = None if ctx is None else ctx.frames.edge("N", "O_head")
         if e is None or ctx is None:
@@ -454,8 +471,10 @@ class ExecutionService(Service):
         from server.calibration import average_poses
 
         mean = average_poses(np.array(Ts), reject_k=None).T
-        d, a = pose_distance(ref, mean)
-        snap = PatientMotionSnapshot(stamp=e.stamp, translation=d, rotation=a)
+        d, a = head_motion(ref, mean, point)
+        snap = PatientMotionSnapshot(
+            stamp=e.stamp, translation=d, rotation=a, at_target=point is not None
+        )
         self._patient = (key, e.stamp, snap)
         return snap
 
@@ -472,7 +491,7 @@ class ExecutionService(Service):
             self._hold = None  # its operator no longer holds the lease: nobody to ask
             ctx.log.info("execution: no more head watch after %s: the lease changed", hold.plan_id)
             return
-        snap = self._head_motion(f"hold-{hold.plan_id}", hold.reference, now)
+        snap = self._head_motion(f"hold-{hold.plan_id}", hold.reference, now, hold.point)
         if snap.translation is None:
             return
         c = self.core
@@ -480,8 +499,9 @@ class ExecutionService(Service):
         if snap.translation <= c.patient_motion_tolerance and rot <= c.patient_rotation_tolerance:
             return
         self._hold = None
+        where = "the target on the head" if snap.at_target else "the patient marker"
         message = (
-            f"the patient marker moved {snap.translation * 1e3:.1f} mm / {math.degrees(rot):.2f} "
+            f"{where} moved {snap.translation * 1e3:.1f} mm / {math.degrees(rot):.2f} "
             f"deg since plan {hold.plan_id} reached its target (tolerance "
             f"{c.patient_motion_tolerance * 1e3:.1f} mm / "
             f"{math.degrees(c.patient_rotation_tolerance):.1f} deg): the target is recomputed"
@@ -794,7 +814,8 @@ class ExecutionService(Service):
             return
         r = self.reports.get(plan_id)
         ref = plan.patient_reference if r is None or r.patient is None else r.patient
-        self._hold = _Hold(plan_id, st.session, np.array(ref, dtype=np.float64))
+        point = self._goal_point(plan_id)
+        self._hold = _Hold(plan_id, st.session, np.array(ref, dtype=np.float64), point)
 
     def _keep_reports(self) -> None:
         while len(self.reports) > 16:
