@@ -199,7 +199,14 @@ ExecutionState = Literal[
 
 
 CorrectionState = Literal[
-    "measuring", "correcting", "on_target", "residual", "out_of_bounds", "unavailable", "failed"
+    "measuring",
+    "correcting",
+    "on_target",
+    "residual",
+    "out_of_bounds",
+    "unavailable",
+    "failed",
+    "stopped",
 ]
 
 

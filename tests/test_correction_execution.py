@@ -383,3 +383,47 @@ async def test_an_error_beyond_the_bound_is_not_corrected_and_stops_the_plan(
     assert d.store is not None
     audit = await d.store.audit(limit=10000)
     assert not [a for a in audit if a.what == f"correct plan {plan_id}"]
+
+
+async def test_a_marker_lost_during_the_correction_stops_it(daemon: Daemon) -> None:
+    """The supervisor watches the correction like any motion: the tool marker occluded while
+    the plan is correcting stops the plan, and the report says it was stopped."""
+    d = daemon
+    w = d.world
+    assert w is not None
+    ex = d.services["execution"]
+    headset = rig.Headset()
+    async with rig.operator(d.port) as op:
+        await motion.take_lease(op)
+        await op.subscribe("execution")
+        stream = asyncio.ensure_future(headset.run(op))
+        try:
+            start = SimWorld.default().joint_positions()
+            away = await motion.move_to(op, joints=[float(v) for v in start])
+            await confirm_when_ready(d, op, away)
+            assert (await motion.follow(op, away["plan_id"], timeout=120.0))["state"] == "done"
+            await op.request({"type": "set_target", "name": TARGET}, timeout=30.0)
+            T_MRI_goal = np.asarray(d.frames.get("MRI", "instrument_target").T)
+            G = w.T_N_MRI() @ T_MRI_goal
+            P = tf.translation(*(3e-3 * G[:3, 0]))  # 3 mm aside: corrections to make
+            d.frames.set("N", "robot_base", P @ w.T_N_robot_base, source="test", static=True)
+            preview = await placement(d, op)
+            plan_id = preview["plan_id"]
+            await confirm_when_ready(d, op, preview)
+            await until(
+                lambda: ex.plan_state(plan_id).value != "executing",  # type: ignore[attr-defined]
+                180.0,
+                "the end of the trajectory",
+            )
+            assert ex.plan_state(plan_id).value == "correcting"  # type: ignore[attr-defined]
+            w.set_occluded("tool")
+            await rig.stopped_with(d, plan_id, "tool_marker_lost")
+            final = await motion.follow(op, plan_id, timeout=60.0)
+        finally:
+            w.set_occluded("tool", False)
+            headset.running = False
+            await stream
+            d.frames.set("N", "robot_base", w.T_N_robot_base, source="test", static=True)
+    assert final["state"] == "stopped" and final["code"] == "tool_marker_lost", final
+    report = final["correction"]
+    assert report["state"] == "stopped" and "tool" in report["reason"], report

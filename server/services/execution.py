@@ -745,6 +745,9 @@ class ExecutionService(Service):
             self._hold_at_target(plan_id)
         else:
             assert reason is not None
+            r = self.reports.get(plan_id)
+            if r is not None and r.state in ("measuring", "correcting"):
+                r.state, r.reason = "stopped", f"stopped during the correction: {reason.message}"
             if self._iiwa is not None:
                 self._iiwa.stop_motion(reason.message)
             self.stops += 1
