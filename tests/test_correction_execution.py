@@ -51,6 +51,8 @@ OFF_M, OFF_RAD = 3e-3, math.radians(0.3)  # the robot registration's error at th
 async def daemon(tmp_path_factory: pytest.TempPathFactory) -> AsyncIterator[Daemon]:
     async with rig.simulated_daemon(tmp_path_factory.mktemp("correction"), **CONFIG) as d:
         await until(lambda: d.services["navigation"].instrument is not None, 120.0, "navigation")  # type: ignore[attr-defined]
+        assert d.world is not None  # the hand-eye calibration: the simulated truth
+        d.frames.set("flange", "O_tool", d.world.T_flange_O_tool, source="test", static=True)
         yield d
 
 
@@ -118,7 +120,6 @@ async def test_a_placement_with_a_poor_robot_registration_is_corrected_onto_the_
     d = daemon
     w = d.world
     assert w is not None
-    d.frames.set("flange", "O_tool", w.T_flange_O_tool, source="test", static=True)
     headset = rig.Headset()
     async with rig.operator(d.port) as op:
         await motion.take_lease(op)
