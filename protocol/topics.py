@@ -198,6 +198,38 @@ ExecutionState = Literal[
 ]
 
 
+CorrectionState = Literal[
+    "measuring",
+    "correcting",
+    "on_target",
+    "residual",
+    "out_of_bounds",
+    "unavailable",
+    "failed",
+    "stopped",
+]
+
+
+class CorrectionMeasurement(WireModel):
+    """One tracker measurement of the instrument against its goal."""
+
+    step: Int = Field(ge=0, description="correction moves made before it (0: the placement's)")
+    translation_mm: Float = Field(ge=0.0)
+    rotation_deg: Float = Field(ge=0.0)
+
+
+class CorrectionReport(WireModel):
+    """The final tracker-based correction of a placement (1.12)."""
+
+    state: CorrectionState
+    steps: Int = Field(default=0, ge=0, description="correction moves made so far")
+    max_steps: Int = Field(default=0, ge=0, description="at most this many (config)")
+    measurements: list[CorrectionMeasurement] = Field(default_factory=list)
+    residual_mm: Float | None = Field(default=None, description="the last measurement's error")
+    residual_deg: Float | None = None
+    reason: str = Field(default="", description="in words, with the figures")
+
+
 class ExecutionMessage(TopicSample):
     """A plan's state changed, or progress while it executes (at most 10 Hz)."""
 
@@ -209,6 +241,17 @@ class ExecutionMessage(TopicSample):
     code: str = Field(default="", description="why it stopped or was refused (machine code)")
     message: str = Field(default="", description="the same, as a sentence for the operator")
     session_id: str | None = Field(default=None, description="the session that caused it")
+    correction: CorrectionReport | None = Field(
+        default=None,
+        description="1.12: a placement's tracker-based correction after its trajectory (the "
+        "state stays 'executing' until it ends)",
+    )
+
+
+def _execution_before_1_12(msg: TopicSample) -> TopicSample:
+    """A subscriber older than 1.12 gets no correction report."""
+    assert isinstance(msg, ExecutionMessage)
+    return msg if msg.correction is None else msg.model_copy(update={"correction": None})
 
 
 # -- target, instrument_preview (1.7): navigation; the models live with their family ------------
@@ -458,7 +501,14 @@ TOPICS: dict[str, Topic] = {
         Topic("tracking", TrackingMessage, "latest", 1, description="NDI tool poses"),
         Topic("robot_state", RobotStateMessage, "latest", 2, description="iiwa state"),
         Topic("clicker", ClickerMessage, "reliable", 3, description="clicker events"),
-        Topic("execution", ExecutionMessage, "reliable", 5, description="plan states, progress"),
+        Topic(
+            "execution",
+            ExecutionMessage,
+            "reliable",
+            5,
+            description="plan states, progress",
+            legacy=Legacy(12, _execution_before_1_12),
+        ),
         Topic("target", TargetMessage, "latest", 7, description="clicker ray hit and target"),
         Topic(
             "instrument_preview",
@@ -498,6 +548,8 @@ __all__ = [
     "AvatarSkeleton",
     "CalibrationMessage",
     "ClickerMessage",
+    "CorrectionMeasurement",
+    "CorrectionReport",
     "ExecutionMessage",
     "FramesMessage",
     "HmdMessage",
