@@ -5,17 +5,21 @@ the protocol by the stub client exactly as ``rams-stub procedure tms|femoroplast
 HMD calibration, clicker (pivot) calibration, patient registration (fiducials digitised with the
 clicker tip, then traced surface points: ICP), robot registration (hand-eye and robot-world from
 robot poses the daemon proposes and executes), the target, the instrument preview, the plan with
-the operator's avatar in the scene, its confirmed execution. Every trial draws new tracker noise
-(a fresh simulator seed) and new fiducial and surface samples. At rest, the instrument's pose is
-compared with the simulated truth (angle-axis rotation, Euclidean translation, at the TCP):
+the operator's avatar in the scene, its confirmed execution and the final tracker-based
+correction (the tool marker measured against the goal, corrected in bounded moves). Every
+trial draws new tracker noise (a fresh simulator seed) and new fiducial and surface samples. At
+rest, the instrument's pose is compared with the simulated truth (angle-axis rotation, Euclidean
+translation, at the TCP):
 
 - **placement** (the paper's figure: the placed instrument against the planned pose, both in the
   tracker's frame): the true TCP against the goal as the daemon holds it in the tracker's frame
-  (``N <- O_head`` measured, ``O_head <- MRI`` registered, ``MRI <- instrument_target``); it
-  holds the robot-base registration's error and the robot's own;
+  (``N <- O_head`` measured, ``O_head <- MRI`` registered, ``MRI <- instrument_target``); after
+  the correction it holds the tool marker's hand-eye calibration error and the tracker's noise
+  (the robot-base registration cancels);
 - **total**: the true TCP against the target on the true anatomy (adds the patient
   registration's error, which no tracker measurement of the instrument can see);
-- **robot**: the true TCP against the forward kinematics of the plan's last joints.
+- **corr** (correction): how far the correction moved the TCP from the plan's last joints
+  (0 when the first measurement was within the correction's tolerance).
 
 Printed beside the paper's TMS 1.88 +- 1.21 mm / 0.51 +- 0.51 deg and femoroplasty
 1.48 +- 0.53 mm / 0.42 +- 0.31 deg, with the simulators' noise model, and a sensitivity table:
@@ -35,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import contextlib
 import dataclasses
 import json
@@ -52,7 +57,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from clients.unity_stub import procedure  # noqa: E402
-from clients.unity_stub.client import StubClient  # noqa: E402
+from clients.unity_stub.client import StubClient, StubError  # noqa: E402
 from devices.iiwa.messages import SessionState  # noqa: E402
 from devices.iiwa.simulator import SimConfig as IiwaSimConfig  # noqa: E402
 from devices.ndi.simulator import SimConfig as NdiSimConfig  # noqa: E402
@@ -113,7 +118,7 @@ def measure(d: Daemon, plan_id: str) -> dict[str, float]:
     for name, (A, B) in {
         "placement": (goal_N, tool_N),
         "total": (true_goal_N, tool_N),
-        "robot": (planned, tool_base),
+        "corr": (planned, tool_base),
     }.items():
         e = pose_error(A, B)
         out[f"{name}_mm"] = float(e.translation[0]) * 1e3
@@ -185,7 +190,39 @@ async def trial(
         await d.stop()
 
 
+class Recent(logging.Handler):
+    """The daemon's last warnings, shown when a trial fails (the bench prints errors only)."""
+
+    def __init__(self, keep: int = 12) -> None:
+        super().__init__(logging.WARNING)
+        self.lines: collections.deque[str] = collections.deque(maxlen=keep)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(f"{record.levelname.lower()} {record.name}: {record.getMessage()}"[:300])
+
+
+RECENT = Recent()
+
+
+async def attempt(
+    use: str, seed: int, noise_x: float, quick: bool, data_dir: Path, verbose: bool = False
+) -> dict[str, float] | str:
+    """One trial's errors, or why it failed (a procedure that did not complete is a result of
+    the experiment too: it is counted, not hidden)."""
+    RECENT.lines.clear()
+    try:
+        return await trial(use, seed, noise_x, quick, data_dir, verbose)
+    except (TimeoutError, RuntimeError, StubError) as e:
+        why = f"{type(e).__name__}: {e}".strip()
+        print(f"  trial failed ({use}, seed {seed}, tracker noise x{noise_x:g}): {why}")
+        for line in RECENT.lines:
+            print(f"    {line}")
+        return why
+
+
 def stats(rows: list[dict[str, float]], key: str) -> tuple[float, float]:
+    if not rows:
+        return math.nan, math.nan
     a = np.array([r[key] for r in rows])
     return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
 
@@ -197,32 +234,41 @@ def fmt(ms: tuple[float, float], digits: int = 2) -> str:
 async def run(args: argparse.Namespace) -> dict[str, Any]:
     trials = 1 if args.quick else args.trials
     results: dict[str, list[dict[str, float]]] = {u: [] for u in USES}
+    failed: dict[str, list[str]] = {u: [] for u in USES}
     seed = 1000
     with tempfile.TemporaryDirectory(prefix="accuracy-placement-") as tmp:
         print(f"{'use':<14}{'trial':>6}{'placement mm':>14}{'deg':>8}{'total mm':>10}{'deg':>8}"
-              f"{'robot mm':>10}{'deg':>8}{'s':>7}")  # fmt: skip
+              f"{'corr mm':>10}{'deg':>8}{'s':>7}")  # fmt: skip
         for use in USES:
             for k in range(trials):
                 seed += 1
                 t0 = time.monotonic()
-                r = await trial(use, seed, 1.0, args.quick, Path(tmp) / f"{use}-{k}", args.verbose)
+                r = await attempt(
+                    use, seed, 1.0, args.quick, Path(tmp) / f"{use}-{k}", args.verbose
+                )
+                if isinstance(r, str):
+                    failed[use].append(r)
+                    continue
                 results[use].append(r)
                 print(f"{use:<14}{k + 1:>6}{r['placement_mm']:>14.3f}{r['placement_deg']:>8.3f}"
-                      f"{r['total_mm']:>10.3f}{r['total_deg']:>8.3f}{r['robot_mm']:>10.3f}"
-                      f"{r['robot_deg']:>8.3f}{time.monotonic() - t0:>7.1f}")  # fmt: skip
+                      f"{r['total_mm']:>10.3f}{r['total_deg']:>8.3f}{r['corr_mm']:>10.3f}"
+                      f"{r['corr_deg']:>8.3f}{time.monotonic() - t0:>7.1f}")  # fmt: skip
         sensitivity: list[dict[str, Any]] = []
         if not args.quick and args.sensitivity_trials > 0:
             for x in (2.0, 4.0):
                 for use in USES:
-                    rows = []
+                    rows: list[dict[str, float]] = []
+                    lost: list[str] = []
                     for k in range(args.sensitivity_trials):
                         seed += 1
-                        rows.append(
-                            await trial(use, seed, x, False, Path(tmp) / f"{use}-x{x:g}-{k}")
-                        )
-                    sensitivity.append({"use": use, "tracker_x": x, "rows": rows})
-                    print(f"  (sensitivity: {use} at tracker noise x{x:g} done)", flush=True)
-    return {"results": results, "sensitivity": sensitivity, "trials": trials}
+                        r = await attempt(use, seed, x, False, Path(tmp) / f"{use}-x{x:g}-{k}")
+                        if isinstance(r, str):
+                            lost.append(r)
+                        else:
+                            rows.append(r)
+                    sensitivity.append({"use": use, "tracker_x": x, "rows": rows, "failed": lost})
+                    print(f"  (sensitivity: {use} at tracker noise x{x:g} done)")
+    return {"results": results, "failed": failed, "sensitivity": sensitivity, "trials": trials}
 
 
 def main() -> int:
@@ -233,6 +279,10 @@ def main() -> int:
     ap.add_argument("--verbose", action="store_true", help="print every line of each procedure")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    logging.getLogger("ramsd").setLevel(logging.WARNING)
+    logging.getLogger("ramsd").addHandler(RECENT)
+    for h in logging.getLogger().handlers:  # the console still shows errors only
+        h.setLevel(logging.ERROR)
     sys.stdout.reconfigure(line_buffering=True)  # type: ignore[union-attr]  # rows as they come
     nd = NdiSimConfig()
     print("Noise model (the simulators'):")
@@ -250,8 +300,10 @@ def main() -> int:
         asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
     out = asyncio.run(run(args))
     res: dict[str, list[dict[str, float]]] = out["results"]
+    failed: dict[str, list[str]] = out["failed"]
     print()
-    print(f"Placement error over {out['trials']} trial(s) per use case (mean +- sd)")
+    done = ", ".join(f"{u} {len(res[u])}/{out['trials']}" for u in USES)
+    print(f"Placement error over the completed trials ({done}; mean +- sd)")
     print(f"{'':<40}{'translation mm':>18}{'rotation deg':>18}")
     summary: dict[str, Any] = {}
     ok = True
@@ -263,8 +315,13 @@ def main() -> int:
               f"{fmt(p['rotation_deg']):>18}")  # fmt: skip
         print(f"{use + ': ours, placement':<40}{fmt(t, 3):>18}{fmt(r, 3):>18}")
         print(f"{use + ': ours, against the true anatomy':<40}{fmt(tt, 3):>18}{fmt(tr, 3):>18}")
-        ok = ok and t[0] < TARGET["translation_mm"] and r[0] < TARGET["rotation_deg"]
+        for why in failed[use]:
+            print(f"{use + ': failed trial':<40}{why}")
+        met = t[0] < TARGET["translation_mm"] and r[0] < TARGET["rotation_deg"]
+        ok = ok and met and not failed[use]  # a failed procedure fails the experiment
         summary[use] = {
+            "completed": len(res[use]),
+            "failed": failed[use],
             "translation_mm": [round(t[0], 4), round(t[1], 4)],
             "rotation_deg": [round(r[0], 4), round(r[1], 4)],
             "total_translation_mm": [round(tt[0], 4), round(tt[1], 4)],
@@ -272,22 +329,27 @@ def main() -> int:
             "ratio": round(t[0] / p["translation_mm"][0], 4),  # ours / the paper's
         }
     print(f"target: placement mean below {TARGET['translation_mm']} mm and "
-          f"{TARGET['rotation_deg']} deg -> {'met' if ok else 'NOT met'}")  # fmt: skip
+          f"{TARGET['rotation_deg']} deg, every trial completed -> "
+          f"{'met' if ok else 'NOT met'}")  # fmt: skip
     sens = []
     if out["sensitivity"]:
         print()
         print("Sensitivity (placement, mean over the row's trials)")
-        print(f"{'use':<14}{'tracker noise':>14}{'mm':>10}{'deg':>10}")
+        print(f"{'use':<14}{'tracker noise':>14}{'mm':>10}{'deg':>10}{'completed':>11}")
         base = {
             u: (stats(res[u], "placement_mm")[0], stats(res[u], "placement_deg")[0]) for u in USES
         }
         for u in USES:
-            print(f"{u:<14}{'x1':>14}{base[u][0]:>10.3f}{base[u][1]:>10.3f}")
+            n = f"{len(res[u])}/{out['trials']}"
+            print(f"{u:<14}{'x1':>14}{base[u][0]:>10.3f}{base[u][1]:>10.3f}{n:>11}")
         for row in out["sensitivity"]:
             m, g = stats(row["rows"], "placement_mm")[0], stats(row["rows"], "placement_deg")[0]
-            print(f"{row['use']:<14}{'x' + format(row['tracker_x'], 'g'):>14}{m:>10.3f}{g:>10.3f}")
+            n = f"{len(row['rows'])}/{len(row['rows']) + len(row['failed'])}"
+            x = "x" + format(row["tracker_x"], "g")
+            print(f"{row['use']:<14}{x:>14}{m:>10.3f}{g:>10.3f}{n:>11}")
             sens.append({"use": row["use"], "tracker_x": row["tracker_x"],
-                         "translation_mm": round(m, 4), "rotation_deg": round(g, 4)})  # fmt: skip
+                         "translation_mm": round(m, 4), "rotation_deg": round(g, 4),
+                         "completed": len(row["rows"]), "failed": row["failed"]})  # fmt: skip
     print(f"({time.monotonic() - t0:.0f} s)")
     print(
         json.dumps(

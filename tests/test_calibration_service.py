@@ -174,6 +174,44 @@ async def test_robot_registration_moves_only_through_confirmed_plans(tmp_path: P
         assert any(a.what.startswith("calibration robot") and a.result == "ok" for a in audit)
 
 
+async def test_a_robot_pose_that_cannot_be_sampled_is_reported_and_tried_again(
+    tmp_path: Path,
+) -> None:
+    """A failure while sampling a pose at rest (here an unexpected error, once) reaches the
+    operator as the run's reason, and the same pose is proposed again: the run never waits for
+    a sample without a word."""
+    overrides = {
+        "services.calibration.robot_poses": 3,
+        "services.calibration.robot_spread_rad": [0.1, 0.1, 0.1, 0.1, 0.4, 0.3, 0.4],
+        "services.calibration.robot_settle_s": 0.1,
+    }
+    async with simulated_daemon(tmp_path, **overrides) as d:
+        svc: Any = d.services["calibration"]
+        real = svc._robot_sample
+        calls = [0]
+
+        async def flaky() -> Any:
+            calls[0] += 1
+            if calls[0] == 1:
+                raise RuntimeError("the marker went away mid-read")
+            return await real()
+
+        svc._robot_sample = flaky
+        async with (
+            rig.operator(d.port) as op,
+            StubClient(port=d.port, name="viewer") as viewer,
+        ):
+            sub = await viewer.subscribe("calibration")
+            result = await cal.register_robot(op)
+            assert result["procedure"] == "robot" and result["samples"] == 3
+            assert calls[0] >= 4  # the failed pose, then three recorded (and any retried)
+            reasons = []
+            while not any("RuntimeError" in r for r in reasons):
+                m = await sub.next(timeout=5.0)
+                reasons.append(m["status"]["reason"])
+            assert any("pose 1 was not recorded" in r for r in reasons), reasons
+
+
 # -- degenerate and hostile input: typed errors, nothing changes ----------------------------------
 
 

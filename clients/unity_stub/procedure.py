@@ -233,6 +233,9 @@ async def _step(
     elif step == "execute":
         final = await motion.follow(c, st["plan_id"], timeout=opts.step_timeout_s)
         say(f"  motion {final['state']}" + (f": {final['message']}" if final["code"] else ""))
+        corr = final.get("correction")
+        if corr and corr.get("reason"):
+            say(f"  correction ({corr['steps']} of at most {corr['max_steps']}): {corr['reason']}")
     st = await _until_step_leaves(c, step, opts.step_timeout_s)
     for r in st["completed"][seen:]:
         say(f"  done {describe_result(r)}")

@@ -876,6 +876,12 @@ class CalibrationService(Service):
             run.state, run.reason = "collecting", e.message
             self._publish(run)
             return
+        except Exception as e:  # never leave the operator waiting for a sample without a word
+            ctx.log.exception("calibration: sampling robot pose %d failed", run.index + 1)
+            run.state = "collecting"
+            run.reason = f"pose {run.index + 1} was not recorded ({type(e).__name__}: {e})"
+            self._publish(run)
+            return
         run.robot_samples.append((A, B))
         run.index += 1
         run.state, run.reason, run.plan_id = "collecting", "", None
@@ -897,7 +903,12 @@ class CalibrationService(Service):
                 ErrorCode.unavailable, "the tracker does not see the tool marker at this pose"
             )
         A = self._tracked("robot_base", "flange", "the flange")
-        B = average_poses(np.stack(list(readings.values()))).T
+        try:
+            B = average_poses(np.stack(list(readings.values()))).T
+        except CalibrationError as e:  # the readings disagree (e.g. the marker at the edge)
+            raise ProtocolError(
+                ErrorCode.degenerate_input, f"the tool marker's readings at this pose: {e}"
+            ) from None
         return A, B
 
     # -- procedures: solving -------------------------------------------------------------------
