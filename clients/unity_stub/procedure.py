@@ -234,8 +234,11 @@ async def _step(
         final = await motion.follow(c, st["plan_id"], timeout=opts.step_timeout_s)
         say(f"  motion {final['state']}" + (f": {final['message']}" if final["code"] else ""))
         corr = final.get("correction")
-        if corr and corr.get("reason"):
-            say(f"  correction ({corr['steps']} of at most {corr['max_steps']}): {corr['reason']}")
+        if corr and corr.get("residual_mm") is not None:
+            say(
+                f"  correction: {corr['steps']} move(s) of at most {corr['max_steps']}, residual "
+                f"{corr['residual_mm']:.2f} mm / {corr['residual_deg']:.2f} deg (tracker)"
+            )
     st = await _until_step_leaves(c, step, opts.step_timeout_s)
     for r in st["completed"][seen:]:
         say(f"  done {describe_result(r)}")
