@@ -362,11 +362,14 @@ def test_concurrent_writers_and_readers() -> None:
     rng = np.random.default_rng(5)
     poses = [random_pose(rng) for _ in range(50)]
     errors: list[BaseException] = []
+    read = threading.Event()  # the reader has read once: the writers' second halves overlap it
 
     def writer() -> None:
         try:
             for k in range(2000):
                 g.set("N", "O_tool", poses[k % 50], source="ndi")
+                if k == 1000:  # on a busy machine both writers could end before any read
+                    read.wait(timeout=30.0)
         except BaseException as exc:  # pragma: no cover - reported below
             errors.append(exc)
 
@@ -378,6 +381,7 @@ def test_concurrent_writers_and_readers() -> None:
         if (r := g.try_get("O_tool", "N")) is not None:
             tf.validate(r.T)
             seen += 1
+            read.set()
     for t in threads:
         t.join()
     assert not errors and seen > 0
