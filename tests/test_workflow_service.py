@@ -62,8 +62,10 @@ async def expect(c: StubClient, msg: dict[str, Any], code: str, text: str = "") 
 
 
 def placement_errors(d: Daemon, plan_id: str) -> dict[str, float]:
-    """The tool's true pose at rest against the plan and against the true anatomy, and the
-    error the daemon's calibrations put into the goal (all from the simulated truth)."""
+    """The tool's true pose at rest against the planned pose in the tracker's frame, against
+    the plan's last joints (the final correction moves it from there), against the true
+    anatomy, and the error the daemon's calibrations put into the goal (all from the simulated
+    truth)."""
     w = d.world
     assert w is not None
     inst = d.services["navigation"].instrument  # type: ignore[attr-defined]
@@ -72,7 +74,9 @@ def placement_errors(d: Daemon, plan_id: str) -> dict[str, float]:
     plan = d.services["execution"].lifecycle.plan(plan_id)  # type: ignore[attr-defined]
     planned = kin.fk(plan.trajectory.positions[-1]) @ T_flange_tcp  # robot_base <- tcp, planned
     actual = kin.fk(w.joint_positions()) @ T_flange_tcp  # where the tool truly is
-    robot = pose_error(planned, actual)
+    robot = pose_error(planned, actual)  # the correction's move (0 if none was needed)
+    # the planned pose as the tracker holds it (N <- O_head measured, O_head <- MRI registered)
+    placed = pose_error(d.frames.get("N", "instrument_target").T, w.T_N_robot_base @ actual)
     # the goal: the instrument pose on the true anatomy, in the true robot base
     T_MRI_goal = d.frames.get("MRI", "instrument_target").T
     true_goal = tf.invert(w.T_N_robot_base) @ w.T_N_MRI() @ T_MRI_goal
@@ -91,6 +95,8 @@ def placement_errors(d: Daemon, plan_id: str) -> dict[str, float]:
         "patient_deg": math.degrees(patient.rotation[0]),
         "base_mm": base.translation[0] * 1e3,
         "base_deg": math.degrees(base.rotation[0]),
+        "placed_mm": placed.translation[0] * 1e3,
+        "placed_deg": math.degrees(placed.rotation[0]),
         "robot_mm": robot.translation[0] * 1e3,
         "robot_deg": math.degrees(robot.rotation[0]),
         "chain_mm": chain.translation[0] * 1e3,
@@ -102,8 +108,12 @@ def placement_errors(d: Daemon, plan_id: str) -> dict[str, float]:
 
 def check_placement(e: dict[str, float]) -> None:
     print("\nplacement: " + ", ".join(f"{k} {v:.3f}" for k, v in e.items()))
-    # against the plan: at rest within the follower's tolerance of the planned joints
-    assert e["robot_mm"] < 2.0 and e["robot_deg"] < 0.6
+    # against the plan: the instrument the tracker measures within 2 mm / 0.6 deg of the planned
+    # pose in the tracker's frame (the issue's bound; the final correction aims at 0.5 / 0.2)
+    assert e["placed_mm"] < 2.0 and e["placed_deg"] < 0.6
+    # the correction moves the robot from the plan's last joints at most by its bound (5 mm /
+    # 2 deg, larger errors are not corrected) and the tolerance it stops within
+    assert e["robot_mm"] < 5.5 and e["robot_deg"] < 2.2
     # against the true anatomy: no more than the calibrations put into the goal plus the robot's
     # own error, and the calibrations' error no more than the patient registration's and the
     # robot base's (measured against the truth) plus the noise of the tracked patient marker's
