@@ -976,6 +976,31 @@ class PlanningService(Service):
             ),
         )
 
+    async def _plan_to(
+        self, T_base_tcp: np.ndarray, speed: float, begin: Callable[[], _Job]
+    ) -> tuple[_Job, PlanResult, _Scene]:
+        """A placement to ``T_base_tcp`` from the measured joints, around the operator's shapes
+        now, in the worker pool; ``begin`` starts its job (replacing a running one) once the
+        scene is current."""
+        q0 = self._execution().measured_joints()
+        scene = await self._current_scene()
+        operator = self._operator()
+        job = begin()
+        result = await self._run(
+            job,
+            plan_job,
+            scene.ref,
+            T_base_tcp,
+            q0,
+            operator,
+            self._placement_config(speed),
+            job.cancel,
+            self.config.preview_period_s,
+            self.config.clearance_samples,
+            scene.procedure,
+        )
+        return job, result, scene
+
     async def _run(self, job: _Job, fn: Any, *args: Any) -> PlanResult:
         """Run a planning job; typed failures become ``refused`` errors with the reason."""
         from server.planning.errors import PlanningCancelled, PlanningError
@@ -1090,24 +1115,8 @@ class PlanningService(Service):
             )
         T = self._in_base(msg.pose, "pose") if msg.pose is not None else self._navigation_target()
         goal = None if msg.pose is not None else self._goal()
-        q0 = execution.measured_joints()
-        scene = await self._current_scene()
-        operator = self._operator()
         speed = msg.speed_factor or self.config.speed_factor
-        job = self._begin(req)
-        result = await self._run(
-            job,
-            plan_job,
-            scene.ref,
-            T,
-            q0,
-            operator,
-            self._placement_config(speed),
-            job.cancel,
-            self.config.preview_period_s,
-            self.config.clearance_samples,
-            scene.procedure,
-        )
+        job, result, scene = await self._plan_to(T, speed, lambda: self._begin(req))
         s = req.session
         owned = _Owned(result.plan, scene, scene.procedure, speed, s.session_id, s.client, goal)
         return self._finish(req.id, job, result, owned, None)
@@ -1285,22 +1294,10 @@ class PlanningService(Service):
                 raise ProtocolError(
                     ErrorCode.unavailable, f"the target cannot be placed: {e}"
                 ) from None
-            q0 = execution.measured_joints()
-            scene = await self._current_scene()
-            operator = self._operator()
-            job = self._begin_job("plan_request", 0, owned.session_id, owned.client)
-            result = await self._run(
-                job,
-                plan_job,
-                scene.ref,
+            job, result, scene = await self._plan_to(
                 T,
-                q0,
-                operator,
-                self._placement_config(owned.speed),
-                job.cancel,
-                self.config.preview_period_s,
-                self.config.clearance_samples,
-                scene.procedure,
+                owned.speed,
+                lambda: self._begin_job("plan_request", 0, owned.session_id, owned.client),
             )
         except asyncio.CancelledError:
             raise
