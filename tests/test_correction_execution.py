@@ -106,6 +106,35 @@ async def confirm_when_ready(d: Daemon, op: Any, preview: dict[str, Any]) -> Non
     await motion.confirm(op, preview)
 
 
+async def back_off_and_target(d: Daemon, op: Any) -> np.ndarray:
+    """The robot back where it began (a previous placement may have left the coil on the head),
+    the named target set; its ``MRI <- instrument_target``."""
+    start = SimWorld.default().joint_positions()  # where the robot began
+    away = await motion.move_to(op, joints=[float(v) for v in start])
+    await confirm_when_ready(d, op, away)
+    assert (await motion.follow(op, away["plan_id"], timeout=120.0))["state"] == "done"
+    await op.request({"type": "set_target", "name": TARGET}, timeout=30.0)
+    return np.asarray(d.frames.get("MRI", "instrument_target").T)
+
+
+async def retarget_announced(
+    op: Any, previews: list[dict[str, Any]], plan_id: str, text: str = ""
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``patient_moved`` alert (its message holding ``text``) and the new plan's preview it
+    names, sent without a request."""
+
+    def alerts() -> list[dict[str, Any]]:
+        return [a for a in op.alerts if a.get("code") == "patient_moved" and text in a["message"]]
+
+    await until(lambda: bool(alerts()), 120.0, "the re-target announcement")
+    alert = alerts()[0]
+    await until(lambda: bool(previews), 10.0, "the new plan's preview")
+    new = previews[-1]
+    assert new["plan_id"] != plan_id and new["plan_id"] in alert["message"], alert
+    assert new.get("reply_to") is None
+    return alert, new
+
+
 async def measured_readings(d: Daemon, plan_id: str) -> int:
     assert d.store is not None
     audit = await d.store.audit(limit=10000)
@@ -200,13 +229,7 @@ async def test_a_head_moved_mid_approach_stops_the_coil_and_waits_for_the_new_pl
         await op.subscribe("execution")
         stream = asyncio.ensure_future(headset.run(op))
         try:
-            # back off the head first (the previous placement left the coil on it)
-            start = SimWorld.default().joint_positions()  # where the robot began
-            away = await motion.move_to(op, joints=[float(v) for v in start])
-            await confirm_when_ready(d, op, away)
-            assert (await motion.follow(op, away["plan_id"], timeout=120.0))["state"] == "done"
-            await op.request({"type": "set_target", "name": TARGET}, timeout=30.0)
-            T_MRI_goal = np.asarray(d.frames.get("MRI", "instrument_target").T)
+            T_MRI_goal = await back_off_and_target(d, op)
             preview = await placement(d, op)
             plan_id = preview["plan_id"]
             await confirm_when_ready(d, op, preview)
@@ -225,19 +248,8 @@ async def test_a_head_moved_mid_approach_stops_the_coil_and_waits_for_the_new_pl
             moved = tf.translation(*shift) @ T_head @ R
             w.set_patient_pose(moved)
             await rig.stopped_with(d, plan_id, "patient_moved")
-            await until(
-                lambda: any(a.get("code") == "patient_moved" for a in op.alerts),
-                120.0,
-                "the re-target announcement",
-            )
-            alert = next(a for a in op.alerts if a.get("code") == "patient_moved")
-            await until(lambda: bool(previews), 10.0, "the new plan's preview")
-            new = previews[-1]
-            assert new["plan_id"] != plan_id and new["plan_id"] in alert["message"], alert
-            assert (
-                new.get("reply_to") is None
-                and new["lease_generation"] == preview["lease_generation"]
-            )
+            alert, new = await retarget_announced(op, previews, plan_id)
+            assert new["lease_generation"] == preview["lease_generation"]
             assert ex.plan_state(new["plan_id"]).value == "previewed"  # type: ignore[attr-defined]
             # nothing moves until the operator confirms it
             q_stop = await rig.at_rest(lambda: sim_q(d))
@@ -284,12 +296,7 @@ async def test_a_head_moved_after_the_coil_reached_its_target_is_previewed_again
         await op.subscribe("execution")
         stream = asyncio.ensure_future(headset.run(op))
         try:
-            start = SimWorld.default().joint_positions()
-            away = await motion.move_to(op, joints=[float(v) for v in start])
-            await confirm_when_ready(d, op, away)
-            assert (await motion.follow(op, away["plan_id"], timeout=120.0))["state"] == "done"
-            await op.request({"type": "set_target", "name": TARGET}, timeout=30.0)
-            T_MRI_goal = np.asarray(d.frames.get("MRI", "instrument_target").T)
+            T_MRI_goal = await back_off_and_target(d, op)
             preview = await placement(d, op)
             plan_id = preview["plan_id"]
             await confirm_when_ready(d, op, preview)
@@ -300,23 +307,7 @@ async def test_a_head_moved_after_the_coil_reached_its_target_is_previewed_again
             # the coil rests on the head; the head moves 3 mm away along the coil's axis
             G = w.T_N_MRI() @ T_MRI_goal
             w.set_patient_pose(tf.translation(*(3e-3 * G[:3, 2])) @ w.T_N_O_head)
-
-            def announced() -> bool:
-                return any(
-                    a.get("code") == "patient_moved" and f"after plan {plan_id}" in a["message"]
-                    for a in op.alerts
-                )
-
-            await until(announced, 120.0, "the re-target announcement")
-            alert = next(
-                a
-                for a in op.alerts
-                if a.get("code") == "patient_moved" and f"after plan {plan_id}" in a["message"]
-            )
-            await until(lambda: bool(previews), 10.0, "the new plan's preview")
-            new = previews[-1]
-            assert new["plan_id"] != plan_id and new["plan_id"] in alert["message"], alert
-            assert new.get("reply_to") is None
+            alert, new = await retarget_announced(op, previews, plan_id, f"after plan {plan_id}")
             # nothing moved, and nothing moves until the operator confirms
             await asyncio.sleep(1.0)
             np.testing.assert_allclose(sim_q(d), q_done, atol=1e-6)
@@ -353,12 +344,7 @@ async def test_an_error_beyond_the_bound_is_not_corrected_and_stops_the_plan(
         await op.subscribe("execution")
         stream = asyncio.ensure_future(headset.run(op))
         try:
-            start = SimWorld.default().joint_positions()
-            away = await motion.move_to(op, joints=[float(v) for v in start])
-            await confirm_when_ready(d, op, away)
-            assert (await motion.follow(op, away["plan_id"], timeout=120.0))["state"] == "done"
-            await op.request({"type": "set_target", "name": TARGET}, timeout=30.0)
-            T_MRI_goal = np.asarray(d.frames.get("MRI", "instrument_target").T)
+            T_MRI_goal = await back_off_and_target(d, op)
             # the registration puts the coil 8 mm short of the goal, out along its axis
             G = w.T_N_MRI() @ T_MRI_goal
             P = tf.translation(*(8e-3 * G[:3, 2]))
@@ -399,12 +385,7 @@ async def test_a_marker_lost_during_the_correction_stops_it(daemon: Daemon) -> N
         await op.subscribe("execution")
         stream = asyncio.ensure_future(headset.run(op))
         try:
-            start = SimWorld.default().joint_positions()
-            away = await motion.move_to(op, joints=[float(v) for v in start])
-            await confirm_when_ready(d, op, away)
-            assert (await motion.follow(op, away["plan_id"], timeout=120.0))["state"] == "done"
-            await op.request({"type": "set_target", "name": TARGET}, timeout=30.0)
-            T_MRI_goal = np.asarray(d.frames.get("MRI", "instrument_target").T)
+            T_MRI_goal = await back_off_and_target(d, op)
             G = w.T_N_MRI() @ T_MRI_goal
             P = tf.translation(*(3e-3 * G[:3, 0]))  # 3 mm aside: corrections to make
             d.frames.set("N", "robot_base", P @ w.T_N_robot_base, source="test", static=True)
