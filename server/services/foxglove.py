@@ -408,13 +408,7 @@ def anatomy_scene(anatomy: Any, unix_s: float) -> bytes:
     from server.navigation.loaders import load_builtin
 
     mesh = load_builtin(anatomy) if isinstance(anatomy, str) else anatomy
-    points = [Point3(x=x, y=y, z=z) for x, y, z in mesh.vertices.tolist()]
-    prim = TriangleListPrimitive(
-        pose=_pose(np.eye(4)),
-        points=points,
-        indices=np.asarray(mesh.faces).reshape(-1).tolist(),
-        color=_color(ANATOMY_COLOR),
-    )
+    prim = _triangles(np.asarray(mesh.vertices), mesh.faces, np.eye(4), ANATOMY_COLOR)
     entity = SceneEntity(
         timestamp=stamp_of(unix_s),
         frame_id=mesh.frame,
