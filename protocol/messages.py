@@ -8,9 +8,9 @@ operator role or the control lease is decided where each is registered with the 
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import Field, TypeAdapter
+from pydantic import BaseModel, Field, TypeAdapter
 
 from protocol.calibration import (
     CalibrationCancel,
@@ -47,6 +47,7 @@ from protocol.planning import (
     PlanCancelled,
     PlanRequest,
     TrajectoryPreview,
+    preview_before_1_13,
 )
 from protocol.topics import (
     AvatarMessage,
@@ -57,6 +58,7 @@ from protocol.topics import (
     FramesMessage,
     HmdMessage,
     InstrumentPreviewMessage,
+    Legacy,
     PlanningMessage,
     RobotStateMessage,
     SimMessage,
@@ -326,6 +328,22 @@ ServerMessage = Annotated[
     | WorkflowMessage,
     Field(discriminator="type"),
 ]
+
+MESSAGE_LEGACY: dict[str, Legacy[Any]] = {
+    "trajectory_preview": Legacy(13, preview_before_1_13),
+}
+"""Messages to one client (replies, unsolicited previews) whose shape changed in a minor: a
+session speaking an older minor gets the shape it knows. Topics keep theirs in ``TOPICS``."""
+
+
+def shaped_for(msg: BaseModel, minor: int) -> BaseModel:
+    """``msg`` as a peer speaking protocol 1.``minor`` knows it."""
+    legacy = MESSAGE_LEGACY.get(str(getattr(msg, "type", "")))
+    if legacy is None or minor >= legacy.minor:
+        return msg
+    converted: BaseModel = legacy.convert(msg)
+    return converted
+
 
 CLIENT_ADAPTER: TypeAdapter[ClientMessage] = TypeAdapter(ClientMessage)
 SERVER_ADAPTER: TypeAdapter[ServerMessage] = TypeAdapter(ServerMessage)

@@ -20,11 +20,23 @@ Poses in ``robot_base`` unless a ``frame`` says otherwise; metres, radians, seco
 
 from __future__ import annotations
 
+import itertools
+import math
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
-from protocol.common import Float, Int, Name, Pose, Quaternion, RequestId, Vec3, WireModel
+from protocol.common import (
+    QUAT_NORMALISE_TOL,
+    Float,
+    Int,
+    Name,
+    Pose,
+    Quaternion,
+    RequestId,
+    Vec3,
+    WireModel,
+)
 from protocol.topics import Joints7
 
 PLAN_ID = r"^[0-9a-f]+$"
@@ -73,7 +85,61 @@ class PoseArray(WireModel):
     q: Quaternion
 
 
+Pose7 = tuple[Float, Float, Float, Float, Float, Float, Float]
+"""A pose as seven numbers: position x, y, z (metres), then the unit quaternion x, y, z, w."""
+
+LINKS = 9
+"""Poses per sample of a ghost robot: link_0 .. link_7 and the flange."""
+
+
+class PreviewMotion(WireModel):
+    """The motion sampled in time, one list per quantity (1.13): sample ``i`` is ``t[i]``,
+    ``q[i]``, ``tcp[i]`` and ``links[i]``. The same numbers as the 1.8 ``samples`` in a fraction
+    of the objects, so a headset (and the daemon) decode a preview several times faster."""
+
+    t: list[Float] = Field(min_length=2, description="seconds from the start, increasing")
+    q: list[Joints7] = Field(description="joint positions, radians")
+    tcp: list[Pose7] = Field(description="the instrument's TCP, [x, y, z, qx, qy, qz, qw]")
+    links: list[list[Pose7]] = Field(
+        description="per sample: link_0 .. link_7 and the flange (a ghost robot), as tcp"
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> PreviewMotion:
+        n = len(self.t)
+        if not (len(self.q) == len(self.tcp) == len(self.links) == n):
+            raise ValueError(
+                f"t, q, tcp and links must have one entry per sample: {n}, {len(self.q)}, "
+                f"{len(self.tcp)}, {len(self.links)}"
+            )
+        if self.t[0] < 0.0 or any(b <= a for a, b in itertools.pairwise(self.t)):
+            raise ValueError("t must start at 0 or later and increase")
+        for i, row in enumerate(self.links):
+            if len(row) != LINKS:
+                raise ValueError(f"links[{i}] has {len(row)} poses, not {LINKS}")
+        for pose in (*self.tcp, *(p for row in self.links for p in row)):
+            n2 = pose[3] * pose[3] + pose[4] * pose[4] + pose[5] * pose[5] + pose[6] * pose[6]
+            if abs(math.sqrt(n2) - 1.0) > QUAT_NORMALISE_TOL:
+                raise ValueError(f"a pose's quaternion has norm {math.sqrt(n2):.6g}, not 1")
+        return self
+
+    def sample(self, i: int) -> PreviewSample:
+        """Sample ``i`` in the 1.8 form."""
+        return PreviewSample.model_construct(
+            t=self.t[i],
+            q=self.q[i],
+            tcp=_pose_array(self.tcp[i]),
+            links=[_pose_array(p) for p in self.links[i]],
+        )
+
+
+def _pose_array(p: Pose7) -> PoseArray:
+    return PoseArray.model_construct(p=(p[0], p[1], p[2]), q=(p[3], p[4], p[5], p[6]))
+
+
 class PreviewSample(WireModel):
+    """One instant of the motion (the form before 1.13, see :class:`PreviewMotion`)."""
+
     t: Float = Field(ge=0.0, description="seconds from the start of the motion")
     q: Joints7 = Field(description="joint positions, radians")
     tcp: PoseArray = Field(description="the instrument's TCP")
@@ -131,7 +197,13 @@ class TrajectoryPreview(WireModel):
     approach_start_s: Float = Field(
         ge=0.0, description="the transfer ends (at rest) and the straight approach starts"
     )
-    samples: list[PreviewSample] = Field(description="the motion in time, first and last exact")
+    motion: PreviewMotion | None = Field(
+        default=None, description="1.13: the motion in time, first and last exact"
+    )
+    samples: list[PreviewSample] | None = Field(
+        default=None,
+        description="before 1.13: the same motion, one object per sample (exactly one of the two)",
+    )
     waypoints: list[EditableWaypoint] = Field(description="the transfer's editable waypoints")
     clearances: list[ObstacleClearance] = Field(default_factory=list)
     replanned_segments: list[Int] = Field(
@@ -140,6 +212,22 @@ class TrajectoryPreview(WireModel):
     supersedes: str | None = Field(default=None, description="the plan this edit replaces")
     operator_shapes: Int = Field(default=0, ge=0, description="operator shapes planned around")
     times: PlanTimes = Field(default_factory=PlanTimes)
+
+    @model_validator(mode="after")
+    def _one_form(self) -> TrajectoryPreview:
+        if (self.motion is None) == (self.samples is None):
+            raise ValueError("a preview has exactly one of 'motion' (1.13) and 'samples'")
+        return self
+
+
+def preview_before_1_13(msg: TrajectoryPreview) -> TrajectoryPreview:
+    """A client older than 1.13 knows only ``samples``, one object per instant."""
+    m = msg.motion
+    if m is None:
+        return msg
+    return msg.model_copy(
+        update={"motion": None, "samples": [m.sample(i) for i in range(len(m.t))]}
+    )
 
 
 class PlanCancelled(WireModel):

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Generic, Literal, TypeVar
 
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 from protocol.common import Bool, Float, FrameName, Hand, Int, Name, Pose, Stamp, Vec3, WireModel
 
@@ -257,14 +257,17 @@ def _execution_before_1_12(msg: TopicSample) -> TopicSample:
 # -- target, instrument_preview (1.7): navigation; the models live with their family ------------
 from protocol.navigation import InstrumentPreviewMessage, TargetMessage  # noqa: E402
 
+M = TypeVar("M", bound=BaseModel)
+
 
 @dataclass(frozen=True)
-class Legacy:
-    """A topic whose sample shape changed in ``minor``: ``convert`` gives older subscribers the
-    shape they know (the hub encodes each shape once per sample, whatever the subscribers)."""
+class Legacy(Generic[M]):
+    """A message whose shape changed in ``minor``: ``convert`` gives older peers the shape they
+    know. For a topic, the hub encodes each shape once per sample, whatever the subscribers;
+    messages to one client are shaped by its session (``protocol.messages.MESSAGE_LEGACY``)."""
 
     minor: int
-    convert: Callable[[TopicSample], TopicSample]
+    convert: Callable[[M], M]
 
 
 # -- planning (1.8): placement planning jobs ------------------------------------------------------
@@ -477,7 +480,7 @@ class Topic:
     since_minor: int
     simulated_only: bool = False
     description: str = ""
-    legacy: Legacy | None = None
+    legacy: Legacy[TopicSample] | None = None
 
     def shape_for(self, minor: int) -> bool:
         """True if a subscriber speaking ``minor`` needs the legacy shape."""

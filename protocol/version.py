@@ -28,6 +28,8 @@ FAMILIES: dict[int, str] = {
     "topic, error code wrong_step)",
     12: "correction (the execution topic's correction report of a placement; on a TMS head "
     "motion, the re-targeted plan's trajectory_preview sent unsolicited to the lease holder)",
+    13: "compact preview (trajectory_preview's motion: one list per quantity instead of one "
+    "object per sample; older sessions still get samples)",
 }
 MINOR = max(FAMILIES)
 PACKED_HANDS_MINOR = 6  # from 1.6, hands may be sent packed (and are forwarded as they came)

@@ -37,6 +37,7 @@ from protocol.messages import (
     Unsubscribe,
     Unsubscribed,
     Welcome,
+    shaped_for,
 )
 from protocol.topics import TOPICS, FramesMessage
 from protocol.version import VERSION, negotiate
@@ -392,8 +393,8 @@ class ClientSession:
 
     # -- sending -------------------------------------------------------------------------------
     def send(self, msg: BaseModel) -> None:
-        """Queue a reliable message (reply, alert, error)."""
-        data = codec.encode_frame(msg, self.encoding)
+        """Queue a reliable message (reply, alert, error), in the shape of the session's minor."""
+        data = codec.encode_frame(shaped_for(msg, self.minor), self.encoding)
         self._record_out(data)
         if not self.outbox.put_reliable(data):
             self._abort("slow_consumer: reliable queue overflow")

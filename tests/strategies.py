@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 
-from protocol import common
+from protocol import common, planning
 
 FINITE = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
 
@@ -52,6 +52,44 @@ def hands() -> st.SearchStrategy[common.Hand]:
     return st.one_of(
         joints.map(lambda j: common.Hand.model_validate({"joints": j})),
         packed_hands().map(lambda p: common.Hand.model_validate({"packed": p})),
+    )
+
+
+@st.composite
+def motions(draw: st.DrawFn) -> dict[str, Any]:
+    """A consistent compact motion (1.13): increasing times, one entry per sample everywhere."""
+    n = draw(st.integers(2, 3))
+    t = [draw(st.floats(0.0, 10.0))]
+    for _ in range(n - 1):
+        t.append(t[-1] + draw(st.floats(1e-3, 1.0)))
+    pose = st.builds(lambda p, q: (*p, *q), st.tuples(FINITE, FINITE, FINITE), unit_quaternions())
+    return {
+        "t": t,
+        "q": draw(st.lists(st.tuples(*[FINITE] * 7), min_size=n, max_size=n)),
+        "tcp": draw(st.lists(pose, min_size=n, max_size=n)),
+        "links": draw(
+            st.lists(
+                st.lists(pose, min_size=planning.LINKS, max_size=planning.LINKS),
+                min_size=n,
+                max_size=n,
+            )
+        ),
+    }
+
+
+def trajectory_previews() -> st.SearchStrategy[BaseModel]:
+    """A preview with its motion in one form: exactly one of ``motion`` and ``samples``."""
+    fields = {
+        name: strategy(f.annotation, f.metadata)
+        for name, f in planning.TrajectoryPreview.model_fields.items()
+        if name not in ("motion", "samples")
+    }
+    samples = st.lists(model_strategy(planning.PreviewSample), min_size=1, max_size=2)
+    form = st.one_of(motions().map(lambda m: {"motion": m}), samples.map(lambda s: {"samples": s}))
+    return st.builds(
+        lambda d, f: planning.TrajectoryPreview.model_validate({**d, **f}),
+        st.fixed_dictionaries(fields),
+        form,
     )
 
 
@@ -138,5 +176,10 @@ def strategy(tp: Any, metadata: list[Any] | None = None) -> st.SearchStrategy[An
 
 
 def model_strategy(model: type[BaseModel]) -> st.SearchStrategy[BaseModel]:
+    # models whose fields constrain each other
+    if model is planning.PreviewMotion:
+        return motions().map(planning.PreviewMotion.model_validate)
+    if model is planning.TrajectoryPreview:
+        return trajectory_previews()
     fields = {name: strategy(f.annotation, f.metadata) for name, f in model.model_fields.items()}
     return st.fixed_dictionaries(fields).map(lambda d: model.model_validate(d))

@@ -102,7 +102,7 @@ async def test_an_operator_reaching_into_the_path_stops_the_placement_before_con
             operator = next(c for c in preview["clearances"] if c["obstacle"] == "operator")
             assert operator["distance_m"] > 0.0
             # the point the flange passes two thirds of the way, in W (the true chain)
-            s = preview["samples"][2 * len(preview["samples"]) // 3]
+            s = planning.samples(preview)[2 * len(planning.samples(preview)) // 3]
             p_base = tf.from_pos_quat(s["links"][-1]["p"], s["links"][-1]["q"])[:3, 3]
             p_W = (tf.invert(T_base_W_true) @ np.append(p_base, 1.0))[:3]
             rest = np.array(SCENARIOS["standing"](0.0, DEFAULT_PATIENT_IN_W).right_wrist)

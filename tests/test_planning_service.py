@@ -13,6 +13,7 @@ targets come from the scenario's own feasibility search.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import re
 import sys
 import time
@@ -25,6 +26,7 @@ import pytest_asyncio
 
 from clients.unity_stub import motion, planning
 from clients.unity_stub.client import StubClient, StubError
+from protocol.version import VERSION
 from server import transforms as tf
 from server.app import Daemon
 from server.planning import scenarios
@@ -113,6 +115,31 @@ async def test_an_edited_waypoint_gives_a_new_preview_that_supersedes_the_old(
                 await op.request(req, timeout=30.0)
             assert e.value.code == code, msg
         assert ex.lifecycle.latest == third["plan_id"]  # type: ignore[attr-defined]
+
+
+async def test_a_1_12_client_gets_the_preview_one_object_per_sample_a_1_13_one_list_per_quantity(
+    daemon: Daemon, targets: list[scenarios.Target]
+) -> None:
+    d = daemon
+    target = targets[1].T_base_tcp
+    for version, form in (("1.12", "samples"), (VERSION, "motion")):
+        async with rig.operator(d.port, f"op-{version}", version=version) as op:
+            preview = await planning.plan(op, pose=pose_msg(target))
+            assert form in preview and len(set(preview) & {"samples", "motion"}) == 1, version
+            # the same motion whichever the form: from the start to the target, nine links
+            samples = planning.samples(preview)
+            assert samples[0]["t"] == 0.0
+            assert samples[-1]["t"] == pytest.approx(preview["duration_s"])
+            assert all(b["t"] > a["t"] for a, b in itertools.pairwise(samples))
+            np.testing.assert_allclose(matrix(samples[-1]["tcp"]), target, atol=1e-6)
+            assert {len(s["links"]) for s in samples} == {9}
+            for s in samples[:: max(1, len(samples) // 5)]:
+                np.testing.assert_allclose(
+                    matrix(s["links"][-1]), Kinematics().fk(s["q"]), atol=1e-6
+                )
+    # what the daemon keeps (and draws in Foxglove) is the compact form
+    latest = d.services["planning"].latest_preview  # type: ignore[attr-defined]
+    assert latest.motion is not None and latest.samples is None
 
 
 async def test_hostile_or_unreachable_requests_are_refused_and_change_nothing(
@@ -257,7 +284,7 @@ async def test_a_hand_moved_into_the_path_after_the_preview_refuses_the_confirm(
         preview = await planning.plan(op, pose=pose_msg(target))
         assert preview["operator_shapes"] == 0  # no headset streaming yet
         # the operator reaches in: the palm where the flange passes a third of the way
-        s = preview["samples"][len(preview["samples"]) // 3]
+        s = planning.samples(preview)[len(planning.samples(preview)) // 3]
         p_base = matrix(s["links"][-1])[:3, 3]
         p_W = (tf.invert(T_base_W) @ np.append(p_base, 1.0))[:3]
         head = {"position": [0.0, 0.0, 0.0], "orientation": [0.0, 0.0, 0.0, 1.0], "frame": "W"}
@@ -368,7 +395,7 @@ async def test_plan_preview_confirm_places_the_coil_and_the_tracker_follows(
         assert preview["operator_shapes"] == 8  # the avatar's sphere and seven capsules
         assert preview["type"] == "trajectory_preview" and len(preview["plan_id"]) == 16
         # the preview: times from 0, the final TCP at the target, the approach split
-        samples = preview["samples"]
+        samples = planning.samples(preview)
         assert samples[0]["t"] == 0.0
         assert samples[-1]["t"] == pytest.approx(preview["duration_s"])
         np.testing.assert_allclose(samples[0]["q"], q0, atol=2e-3)

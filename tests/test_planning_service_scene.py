@@ -129,14 +129,14 @@ async def test_the_navigation_target_is_planned_with_navigations_anatomy_and_coi
         T_base_target = d.frames.get("robot_base", "instrument_target").T
         np.testing.assert_allclose(matrix(preview["target"]), T_base_target, atol=5e-3)
         np.testing.assert_allclose(
-            matrix(preview["samples"][-1]["tcp"]), matrix(preview["target"]), atol=1e-6
+            matrix(planning.samples(preview)[-1]["tcp"]), matrix(preview["target"]), atol=1e-6
         )
         assert preview["procedure"] == "tms"
         # the Foxglove view draws the preview's TCP path (what a /scene subscriber gets)
         fox.follow_pipelines()
         drawn = scene_decoder().FromString(fox._entities["trajectory"])  # type: ignore[attr-defined]
         (line,) = drawn.entities[0].lines
-        tcp = np.array([s["tcp"]["p"] for s in preview["samples"]])
+        tcp = np.array([s["tcp"]["p"] for s in planning.samples(preview)])
         np.testing.assert_allclose([[p.x, p.y, p.z] for p in line.points], tcp, atol=1e-12)
         anatomy = next(c for c in preview["clearances"] if c["obstacle"] == "anatomy")
         assert anatomy["distance_m"] < 0.01  # the coil ends on the scalp

@@ -3,6 +3,7 @@
     preview = await plan(c, pose={"position": [...], "orientation": [x, y, z, w],
                                   "frame": "robot_base"})    # or plan(c, target="navigation")
     print(describe_trajectory(preview))
+    for s in samples(preview): ...                           # t, q, tcp and links of each instant
     edited = await edit(c, preview, 1, joints=[...])         # a new preview, a new plan id
     await motion.confirm(c, edited)                          # confirm_execute (protocol 1.5)
     await motion.follow(c, edited["plan_id"])
@@ -61,6 +62,24 @@ async def cancel(c: StubClient) -> dict[str, Any]:
     return await c.request({"type": "cancel_plan"})
 
 
+def samples(p: dict[str, Any]) -> list[dict[str, Any]]:
+    """The preview's motion, one dict per instant: ``t``, ``q``, ``tcp`` and ``links`` (poses as
+    ``{"p": [x, y, z], "q": [x, y, z, w]}``). From 1.13 the daemon sends the motion as one list
+    per quantity (``motion``, poses as seven numbers); before, as these objects (``samples``)."""
+    if "samples" in p:
+        out: list[dict[str, Any]] = p["samples"]
+        return out
+    m = p["motion"]
+
+    def pose(v: list[float]) -> dict[str, Any]:
+        return {"p": v[:3], "q": v[3:]}
+
+    return [
+        {"t": t, "q": q, "tcp": pose(tcp), "links": [pose(v) for v in links]}
+        for t, q, tcp, links in zip(m["t"], m["q"], m["tcp"], m["links"], strict=True)
+    ]
+
+
 def describe_trajectory(p: dict[str, Any]) -> str:
     deg = [round(math.degrees(v), 1) for v in p["goal"]]
     lines = [
@@ -68,7 +87,7 @@ def describe_trajectory(p: dict[str, Any]) -> str:
         f"(approach from {p['approach_start_s']:.2f} s, speed factor {p['speed_factor']:g}, "
         f"planner {p['planner']}, {p['times']['total_ms']:.0f} ms)",
         f"  {len(p['waypoints'])} editable waypoints (1..{len(p['waypoints']) - 1}), "
-        f"{len(p['samples'])} samples, {p['operator_shapes']} operator shapes",
+        f"{len(samples(p))} samples, {p['operator_shapes']} operator shapes",
     ]
     for c in p["clearances"]:
         lines.append(

@@ -894,8 +894,8 @@ class FoxgloveService(Service):
             self._follow("clicker_ray", None, lambda: None)
         plan: Any = ctx.service("planning")
         pv = getattr(plan, "latest_preview", None) if plan is not None else None
-        if pv is not None:
-            pts = np.array([s.tcp.p for s in pv.samples], dtype=np.float64)
+        if pv is not None and pv.motion is not None:
+            pts = np.array(pv.motion.tcp, dtype=np.float64)[:, :3]
             self._follow("trajectory", pv.plan_id, lambda: self.show_trajectory(pts))
         avatar: Any = ctx.service("avatar")
         st = getattr(avatar, "state", None) if avatar is not None else None

@@ -67,7 +67,7 @@ from protocol.planning import (
     PlanRequest,
     PlanTimes,
     PoseArray,
-    PreviewSample,
+    PreviewMotion,
     TrajectoryPreview,
 )
 from protocol.topics import PlanningMessage
@@ -298,6 +298,13 @@ def _pa(T: np.ndarray) -> PoseArray:
     return PoseArray(p=(p[0], p[1], p[2]), q=(q[0], q[1], q[2], q[3]))
 
 
+def _pose7(T: np.ndarray) -> np.ndarray:
+    """Poses (..., 4, 4) -> (..., 7): position, then the quaternion [x, y, z, w]."""
+    flat = T.reshape(-1, 4, 4)
+    out = np.array([np.concatenate(tf.to_pos_quat(M)) for M in flat])
+    return out.reshape(*T.shape[:-2], 7)
+
+
 def _j7(q: Any) -> tuple[float, float, float, float, float, float, float]:
     v = [float(x) for x in q]
     return (v[0], v[1], v[2], v[3], v[4], v[5], v[6])
@@ -330,12 +337,14 @@ def _result(
     T_flange_tcp = inst.T_flange_tcp if inst else np.eye(4)
     kin = Kinematics()
     times = np.unique(np.append(np.arange(0.0, traj.duration, period), traj.duration))
-    samples = []
-    for t in times:
-        q = traj.sample(float(t))[0]
-        links = kin.link_poses(q)
-        tcp = _pa(links[-1] @ T_flange_tcp)
-        samples.append(PreviewSample(t=float(t), q=_j7(q), tcp=tcp, links=[_pa(L) for L in links]))
+    qs = np.array([traj.sample(float(t))[0] for t in times])
+    links = np.array([kin.link_poses(q) for q in qs])  # (n, 9, 4, 4)
+    motion = PreviewMotion(
+        t=times.tolist(),
+        q=qs.tolist(),
+        tcp=_pose7(links[:, -1] @ T_flange_tcp).tolist(),
+        links=_pose7(links).tolist(),
+    )
     waypoints = [
         EditableWaypoint(
             index=k, t=float(pv.waypoint_times[k]), q=_j7(q), tcp=_pa(kin.fk(q) @ T_flange_tcp)
@@ -368,7 +377,7 @@ def _result(
         pre_placement=_pa(plan.T_base_pre),
         approach_offset_m=float(np.linalg.norm(plan.T_base_tcp[:3, 3] - plan.T_base_pre[:3, 3])),
         approach_start_s=float(plan.transfer.duration),
-        samples=samples,
+        motion=motion,
         waypoints=waypoints,
         clearances=clearances,
         replanned_segments=list(plan.replanned_segments),
