@@ -1,8 +1,12 @@
 """Session recording to MCAP: every topic sample, every protocol message, the raw device streams.
 
 One :class:`Recorder` per daemon. ``record`` is what the hot paths call (the hub, the sessions,
-the device adapters): a bounded queue put, never a write; one writer thread owns the files. A
-full queue drops the message and counts it (the disk is not allowed to slow the daemon).
+the device adapters): an append to a bounded in-memory queue, never a write and never a thread
+wake-up; one writer thread owns the files and drains the queue every ``POLL_S`` (20 ms). Waking
+the writer for each message (a ``queue.Queue`` put notifies a condition) made it preempt the
+event loop in the middle of a fan-out a thousand times a second; polling batches the writes and
+leaves the loop alone. A full queue drops the message and counts it (the disk is not allowed to
+slow the daemon).
 
 Files: ``DATA_DIR/recordings/ramsd-YYYYmmdd-HHMMSS-N.mcap``, chunked and zstd-compressed by the
 ``mcap`` package. A file is closed (with its summary and index) and the next one started when it
@@ -31,9 +35,9 @@ import contextlib
 import json
 import logging
 import os
-import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,7 +79,7 @@ class _File:
     channels: dict[int, int] = field(default_factory=dict)  # our channel key -> mcap channel id
 
 
-_STOP = object()
+POLL_S = 0.02  # how often the writer thread drains the queue
 
 
 class Recorder:
@@ -99,7 +103,9 @@ class Recorder:
         self.flush_s = flush_s
         self.unix_ns = unix_ns
         self.stats = RecorderStats()
-        self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_limit)
+        self.queue_limit = queue_limit
+        self._queue: deque[tuple[int, int, bytes]] = deque()
+        self._stop = threading.Event()
         self._specs: list[ChannelSpec] = []
         self._keys: dict[ChannelSpec, int] = {}
         self._lock = threading.Lock()
@@ -125,11 +131,12 @@ class Recorder:
         return key
 
     def record(self, key: int, data: bytes, unix_ns: int | None = None) -> None:
-        """Queue one message on channel ``key``; dropped (and counted) if the writer is behind."""
-        try:
-            self._queue.put_nowait((key, self.unix_ns() if unix_ns is None else unix_ns, data))
-        except queue.Full:
+        """Queue one message on channel ``key``; dropped (and counted) if the writer is behind.
+        Safe from any thread: a deque append is atomic, and nothing is woken."""
+        if len(self._queue) >= self.queue_limit:
             self.stats.dropped += 1
+            return
+        self._queue.append((key, self.unix_ns() if unix_ns is None else unix_ns, data))
 
     # -- life cycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -137,6 +144,7 @@ class Recorder:
         self.directory.mkdir(parents=True, exist_ok=True)
         if not os.access(self.directory, os.W_OK):
             raise PermissionError(f"recording directory {self.directory} is not writable")
+        self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="ramsd-recorder", daemon=True)
         self._thread.start()
 
@@ -144,8 +152,7 @@ class Recorder:
         """Write what is queued, close the file with its summary, stop the thread."""
         if self._thread is None:
             return
-        with contextlib.suppress(queue.Full):
-            self._queue.put(_STOP, timeout=timeout)
+        self._stop.set()
         self._thread.join(timeout)
         self._thread = None
 
@@ -156,15 +163,9 @@ class Recorder:
     def _run(self) -> None:
         last_flush = time.monotonic()
         while True:
+            stopping = self._stop.wait(POLL_S)
             try:
-                item = self._queue.get(timeout=self.flush_s)
-            except queue.Empty:
-                item = None
-            if item is _STOP:
-                break
-            try:
-                if item is not None:
-                    self._write(*item)
+                self._drain()
                 now = time.monotonic()
                 if self._file is not None and now - last_flush >= self.flush_s:
                     self._file.writer.flush()
@@ -176,7 +177,17 @@ class Recorder:
                 if self.stats.errors <= 3:
                     log.exception("recording: a write failed")
                 self._abandon()
+            if stopping:
+                break
         self._close_file()
+
+    def _drain(self) -> None:
+        """Write what is queued now. Between messages the thread yields the GIL (``sleep(0)``),
+        so a long backlog is written beside the event loop, not in one stretch that holds it."""
+        q = self._queue
+        while q:
+            self._write(*q.popleft())
+            time.sleep(0)
 
     def _write(self, key: int, unix_ns: int, data: bytes) -> None:
         f = self._file or self._open()
