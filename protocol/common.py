@@ -136,7 +136,7 @@ PACKED_CHARS = 4 * ((PACKED_BYTES + 2) // 3)  # 1112 base64 characters
 _PACKED_ALL = struct.Struct(f"<{len(HAND_JOINTS) * len(PACKED_FIELDS)}f")
 _UNIT_EXACT = 1e-6  # float32 quaternions this close to unit are forwarded as they came
 _RADIUS_MAX = struct.unpack("<f", struct.pack("<f", 0.2))[0]  # 0.2 m as float32 rounds it
-_EXACT_LO, _EXACT_HI = (1.0 - _UNIT_EXACT) ** 2, (1.0 + _UNIT_EXACT) ** 2
+_EXACT_LO, _EXACT_HI = 1.0 - _UNIT_EXACT, 1.0 + _UNIT_EXACT
 
 JointRow = tuple[Vec3, tuple[float, float, float, float], float]
 """One joint as plain numbers: (position, quaternion [x, y, z, w], radius)."""
@@ -199,13 +199,12 @@ def _check_packed(packed: str) -> str:
     if radii and not (min(radii) >= 0.0 and max(radii) <= _RADIUS_MAX):
         bad = next(r for r in radii if not 0.0 <= r <= _RADIUS_MAX)
         raise ValueError(f"joint radius {bad:.4g} m is outside [0, 0.2]")
-    quats = zip(v[3::8], v[4::8], v[5::8], v[6::8], strict=True)
-    sq = [x * x + y * y + z * z + w * w for x, y, z, w in quats]
-    if not sq or (min(sq) >= _EXACT_LO and max(sq) <= _EXACT_HI):
+    norms = list(map(math.hypot, v[3::8], v[4::8], v[5::8], v[6::8]))  # no Python-level loop
+    if not norms or (min(norms) >= _EXACT_LO and max(norms) <= _EXACT_HI):
         return packed
-    lo, hi = (1.0 - QUAT_NORMALISE_TOL) ** 2, (1.0 + QUAT_NORMALISE_TOL) ** 2
-    if not (min(sq) >= lo and max(sq) <= hi):
-        n = math.sqrt(next(q for q in sq if not lo <= q <= hi))
+    lo, hi = 1.0 - QUAT_NORMALISE_TOL, 1.0 + QUAT_NORMALISE_TOL
+    if not (min(norms) >= lo and max(norms) <= hi):
+        n = next(q for q in norms if not lo <= q <= hi)
         raise ValueError(f"a joint's quaternion norm {n:.6g} is not 1 within {QUAT_NORMALISE_TOL}")
     rows_out: dict[str, JointRow] = {}
     for name, (p, (qx, qy, qz, qw), r) in unpack_hand(packed).items():
