@@ -12,7 +12,13 @@
    no validation or sessions): the machine's own floor for the path (kernel loopback sends and
    process wake-ups), and the daemon's p99 as a ratio of it.
 
-    python bench/protocol_bench.py [--quick] [--clients 8] [--seconds 20]
+The daemon (and the relay in its run) is pinned to CPU 0 and the publisher and the subscribers to
+the other CPUs, as if the clients were on their own machines (a headset is): sharing a core with
+its own eight subscribers, every loopback write wakes a subscriber that preempts the daemon on
+the spot, and the writes to the last clients cost three to four times as much (measured on a
+2-core VM: 30-40 us per write instead of 9). ``--no-pin`` measures that shared case.
+
+    python bench/protocol_bench.py [--quick] [--clients 8] [--seconds 20] [--no-pin]
 
 The last line of stdout is one JSON object with the figures.
 """
@@ -68,23 +74,34 @@ def tracking_frame() -> TrackingMessage:
     return TrackingMessage(seq=1, stamp=1234.5, frame_number=4711, tools=tools)
 
 
-def bench_codec(n: int) -> dict[str, dict[str, float]]:
+def bench_codec(n: int, rounds: int = 5) -> dict[str, dict[str, float]]:
+    """Encode and decode times per message: the encodings take turns, ``rounds`` rounds of
+    ``n / rounds`` messages each, and each figure is its best round (like ``timeit``), so a
+    hiccup of the machine during one encoding's turn does not decide the ratio."""
     msg = tracking_frame()
-    out: dict[str, dict[str, float]] = {}
-    for enc in (Encoding.json, Encoding.msgpack):
-        payload = codec.encode(msg, enc)
+    encs = (Encoding.json, Encoding.msgpack)
+    payloads = {enc: codec.encode(msg, enc) for enc in encs}
+    for enc in encs:
         for _ in range(200):
             codec.decode_server(codec.encode(msg, enc), enc)
-        t0 = time.perf_counter()
-        for _ in range(n):
-            codec.encode(msg, enc)
-        t_enc = (time.perf_counter() - t0) / n
-        t0 = time.perf_counter()
-        for _ in range(n):
-            codec.decode_server(payload, enc)
-        t_dec = (time.perf_counter() - t0) / n
+    per = max(1, n // rounds)
+    best = {(enc, step): float("inf") for enc in encs for step in ("encode", "decode")}
+    for _ in range(rounds):
+        for enc in encs:
+            t0 = time.perf_counter()
+            for _ in range(per):
+                codec.encode(msg, enc)
+            t1 = time.perf_counter()
+            for _ in range(per):
+                codec.decode_server(payloads[enc], enc)
+            t2 = time.perf_counter()
+            best[enc, "encode"] = min(best[enc, "encode"], (t1 - t0) / per)
+            best[enc, "decode"] = min(best[enc, "decode"], (t2 - t1) / per)
+    out: dict[str, dict[str, float]] = {}
+    for enc in encs:
+        t_enc, t_dec = best[enc, "encode"], best[enc, "decode"]
         out[enc.value] = {
-            "bytes": len(payload),
+            "bytes": len(payloads[enc]),
             "encode_us": t_enc * 1e6,
             "decode_us": t_dec * 1e6,
             "total_us": (t_enc + t_dec) * 1e6,
@@ -92,7 +109,15 @@ def bench_codec(n: int) -> dict[str, dict[str, float]]:
     return out
 
 
-def start_daemon(sets: list[str]) -> tuple[subprocess.Popen[str], int]:
+def server_cpus(pin: bool) -> tuple[set[int] | None, set[int] | None]:
+    """(the daemon's CPUs, the clients' CPUs), or (None, None) unpinned or on one CPU."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if not pin or len(cpus) < 2:
+        return None, None
+    return {cpus[0]}, set(cpus[1:])
+
+
+def start_daemon(sets: list[str], cpus: set[int] | None) -> tuple[subprocess.Popen[str], int]:
     cmd = [
         sys.executable, "-m", "server", "--port", "0", "--data-dir", "/tmp/ramsd-bench",
         "--set", "devices.ndi.mode=off", "--set", "devices.iiwa.mode=off",
@@ -101,7 +126,14 @@ def start_daemon(sets: list[str]) -> tuple[subprocess.Popen[str], int]:
     for kv in sets:
         cmd += ["--set", kv]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        cmd,
+        cwd=ROOT,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        preexec_fn=None if cpus is None else (lambda: os.sched_setaffinity(0, cpus)),
+    )
     assert proc.stderr is not None
     while True:
         line = proc.stderr.readline()
@@ -141,11 +173,13 @@ def publisher(port: int, seconds: float, ready: Any, sent: Any, packed: bool) ->
     uvloop.run(run())
 
 
-def relay(port_out: Any) -> None:
+def relay(port_out: Any, cpus: set[int] | None) -> None:
     """The peer: the least a correct server must do on this path, on the same machine. It
     reads the publisher's frames, decodes each JSON payload once, re-encodes it once as msgpack,
     and writes the right one to each subscriber (TCP_NODELAY, uvloop, one process). No
     validation, no sessions, no topics: its latency is this machine's floor for the path."""
+    if cpus is not None:
+        os.sched_setaffinity(0, cpus)
     import msgpack
     import uvloop
 
@@ -305,6 +339,11 @@ def main() -> int:
         help="the headset's hand form: packed (1.6, what a headset sends) or joints (1.0)",
     )
     ap.add_argument(
+        "--no-pin",
+        action="store_true",
+        help="let the daemon share its CPUs with the publisher and the subscribers",
+    )
+    ap.add_argument(
         "--set",
         action="append",
         default=[],
@@ -322,14 +361,17 @@ def main() -> int:
         print(f"  {enc:<9}{f['bytes']:>7}{figs}")
 
     packed = args.hands == "packed"
-    proc, port = start_daemon(args.set)
+    daemon_cpus, client_cpus = server_cpus(not args.no_pin)
+    if client_cpus is not None:
+        os.sched_setaffinity(0, client_cpus)  # the publisher and the subscribers (inherited)
+    proc, port = start_daemon(args.set, daemon_cpus)
     try:
         lat = fan_out(port, publisher, args.clients, seconds, packed)
     finally:
         proc.terminate()
         proc.wait(timeout=10)
     peer_port = mp.Value("i", 0)
-    peer = mp.Process(target=relay, args=(peer_port,), daemon=True)
+    peer = mp.Process(target=relay, args=(peer_port, daemon_cpus), daemon=True)
     peer.start()
     try:
         while peer_port.value == 0:
@@ -344,6 +386,12 @@ def main() -> int:
         f"\n60 Hz hmd topic ({args.hands} hands) -> {args.clients} clients on loopback, "
         f"{seconds:g} s"
     )
+    where = (
+        "daemon and peer sharing every CPU with the clients"
+        if daemon_cpus is None
+        else f"daemon and peer on CPU {sorted(daemon_cpus)}, clients on {sorted(client_cpus or ())}"
+    )
+    print(f"  {where}")
     print(f"  samples received {len(lat)} of ~{expected}")
     print(f"  publish->receipt p50 {p50:.3f} ms   p99 {p99:.3f} ms   max {max(lat) * 1e3:.3f} ms")
     peer50, peer99 = pct(peer_lat, 50) * 1e3, pct(peer_lat, 99) * 1e3
@@ -365,6 +413,7 @@ def main() -> int:
         ),
         "fanout_clients": args.clients,
         "hands": args.hands,
+        "pinned": daemon_cpus is not None,
         "fanout_p50_ms": round(p50, 3),
         "fanout_p99_ms": round(p99, 3),
         "fanout_mean_ms": round(statistics.fmean(lat) * 1e3, 3),
