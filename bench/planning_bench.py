@@ -18,8 +18,11 @@ an asyncio loop (uvloop when installed) through ``server.workers.WorkerPool(size
 service's own job (``server.services.planning.plan_job``: the scene registered once per worker
 from a file, the plan, the preview with link poses and clearances, the wire model), two problems
 at a time, while the loop samples the overshoot of ``asyncio.sleep(1 ms)`` (the measurement of
-``bench/loop_lag_bench.py``). Budget: lag p99 < 1 ms. For contrast, a few of the same jobs in a
-thread of the loop (OMPL's solve() holds the GIL). The last stdout line is one JSON object.
+``bench/loop_lag_bench.py``). The operator's shapes are built before the measurement, as the
+daemon has them ready (its avatar thread computes them), and the loop's start-up heap is frozen
+out of the collector's way as ``ramsd`` freezes its own. Budget: lag p99 < 1 ms. For contrast,
+a few of the same jobs in a thread of the loop (OMPL's solve() holds the GIL). The last stdout
+line is one JSON object.
 
     python bench/planning_bench.py [--quick]
 """
@@ -28,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import sys
 import tempfile
@@ -213,6 +217,9 @@ async def loop_lag(suite: list, n_thread: int) -> dict[str, Any]:
     flags = svc.CancelFlags()
     cfg = PlacementConfig()
     ordered = sorted(suite, key=lambda p: p[0] != "tms")  # one scene switch per worker
+    operators = {pos: S.operator_at(pos) for pos in S.OPERATOR_POSITIONS}  # the avatar's, ready
+    gc.collect()
+    gc.freeze()  # as ramsd does once started (server/cli.py)
     out: dict[str, Any] = {"idle": await lag_while(None, 1.0)}
     pool = WorkerPool(size=2)
     await pool.start()
@@ -230,7 +237,7 @@ async def loop_lag(suite: list, n_thread: int) -> dict[str, Any]:
                     refs[kind],
                     T,
                     S.Q_HOME,
-                    S.operator_at(pos),
+                    operators[pos],
                     cfg,
                     flags.take(),
                     0.1,
@@ -266,7 +273,7 @@ async def loop_lag(suite: list, n_thread: int) -> dict[str, Any]:
                     refs[kind],
                     T,
                     S.Q_HOME,
-                    S.operator_at(pos),
+                    operators[pos],
                     cfg,
                     flags.take(),
                     0.1,
@@ -276,6 +283,7 @@ async def loop_lag(suite: list, n_thread: int) -> dict[str, Any]:
 
         out["thread"] = await lag_while(in_thread, 0.0)
     flags.close()
+    gc.unfreeze()  # objects freed at exit as usual (nanobind reports the ones that are not)
     for f in tmp.iterdir():
         f.unlink()
     tmp.rmdir()

@@ -20,11 +20,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from server import transforms as tf
+from server.planning.approach import cartesian_approach
 from server.planning.errors import PlanningError
-from server.planning.ik import solve_ik
-from server.planning.placement import pre_placement_pose
+from server.planning.ik import flange_target, solve_ik
+from server.planning.placement import PlacementConfig, pre_placement_pose
 from server.planning.primitives import cylinder_mesh, ellipsoid_mesh
-from server.planning.robot import planning_limits
+from server.planning.robot import Kinematics, planning_limits
 from server.planning.scene import CollisionScene
 from server.planning.scene_spec import (
     Instrument,
@@ -183,16 +184,23 @@ class Target:
 
 def _feasible(scenes: list[CollisionScene], T: Array, offset: float) -> bool:
     """The final pose (instrument touching the anatomy) and the pre-placement pose both have a
-    collision-free IK solution within the limits, with the operator at each of the positions."""
+    collision-free IK solution within the limits, and the straight approach between them is
+    clear, with the operator at each of the positions. The approach is what rules out a drill
+    entry on bone that slopes away from the tool axis: the bit's edge would enter the bone
+    before the last ``contact_tolerance`` of the approach, at any arm configuration (a target
+    a surgeon could not reach either, refused by the planner with ``approach_blocked``)."""
     lim = planning_limits()
     inst: Instrument | None = scenes[0].spec.instrument
     T_f = inst.T_flange_tcp if inst else None
+    kin = Kinematics()
+    step = PlacementConfig().approach_step
     try:
         for scene in scenes:
             scene.contact_allowed = True
             solve_ik(T, Q_HOME, lim, scene, T_f)
             scene.contact_allowed = False
-            solve_ik(pre_placement_pose(T, offset), Q_HOME, lim, scene, T_f)
+            pre = solve_ik(pre_placement_pose(T, offset), Q_HOME, lim, scene, T_f)
+            cartesian_approach(scene, kin, pre.q, flange_target(T, T_f), lim, step)
     except PlanningError:
         return False
     finally:
