@@ -56,7 +56,7 @@ from server.recording import ChannelSpec, Recorder, json_schema_spec
 from server.routing import Request, Router, Rule
 from server.services import service_classes
 from server.services.base import Service, ServiceContext
-from server.session import ClientSession
+from server.session import ClientSession, Inbox, start_server
 from server.simworld import SimWorld
 from server.store import Store
 from server.wire import pose_of
@@ -162,8 +162,8 @@ class Daemon:
         self._start_recording()
         await self._start_devices()
         await self._start_services()
-        self._server = await asyncio.start_server(
-            self._on_connect, cfg.host, cfg.port, reuse_address=True, limit=cfg.max_frame_bytes
+        self._server = await start_server(
+            self._on_connect, cfg.host, cfg.port, limit=cfg.max_frame_bytes
         )
         self.port = self._server.sockets[0].getsockname()[1]
         self._tasks.append(asyncio.create_task(self._status_loop(), name="status"))
@@ -314,7 +314,7 @@ class Daemon:
         await self.stop()
 
     # -- connections ---------------------------------------------------------------------------
-    async def _on_connect(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    async def _on_connect(self, reader: Inbox, writer: asyncio.StreamWriter) -> None:
         task = asyncio.current_task()
         assert task is not None
         try:

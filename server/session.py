@@ -14,8 +14,8 @@ import inspect
 import logging
 import socket
 import uuid
-from collections.abc import Awaitable, Callable
-from typing import TYPE_CHECKING, Any
+from collections.abc import Awaitable, Callable, Coroutine, Iterable
+from typing import TYPE_CHECKING, Any, SupportsIndex
 
 from pydantic import BaseModel
 
@@ -59,10 +59,65 @@ PROBE_BURST_PERIOD_S = 0.05
 PROBE_PERIOD_S = 2.0
 
 
+class Inbox(asyncio.StreamReader):
+    """A connection's ``StreamReader`` with a direct lane for the session.
+
+    During the handshake bytes are buffered and read the ordinary way (``buffered_bytes`` counts
+    what is buffered and not yet read). Once the session sets ``sink``, each chunk the transport
+    delivers goes straight to it, from the protocol's ``data_received``: a request is decoded and
+    served in the loop callback that read it, instead of waking the session's task through the
+    buffer one loop iteration later (measured with bench/protocol_bench.py: about 45 us per
+    frame on a 2-core VM, and the frame no longer waits behind the other ready callbacks).
+    ``on_end(exc)`` is called when the connection ends: at the end of the stream (None) or on a
+    transport error.
+    """
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(limit=limit)
+        self.sink: Callable[[bytes], None] | None = None
+        self.on_end: Callable[[Exception | None], None] | None = None
+        self.buffered_bytes = 0
+
+    def feed_data(self, data: Iterable[SupportsIndex]) -> None:
+        chunk = data if isinstance(data, bytes) else bytes(data)  # a transport gives bytes
+        if self.sink is not None:
+            self.sink(chunk)
+            return
+        self.buffered_bytes += len(chunk)
+        super().feed_data(chunk)
+
+    def feed_eof(self) -> None:
+        super().feed_eof()
+        if self.on_end is not None:
+            self.on_end(None)
+
+    def set_exception(self, exc: Exception) -> None:
+        super().set_exception(exc)
+        if self.on_end is not None:
+            self.on_end(exc)
+
+
+async def start_server(
+    client_connected: Callable[[Inbox, asyncio.StreamWriter], Awaitable[None]],
+    host: str,
+    port: int,
+    limit: int,
+) -> asyncio.Server:
+    """``asyncio.start_server`` with an :class:`Inbox` as each connection's reader."""
+    loop = asyncio.get_running_loop()
+
+    def factory() -> asyncio.StreamReaderProtocol:
+        return asyncio.StreamReaderProtocol(Inbox(limit), client_connected)  # type: ignore[arg-type]
+
+    return await loop.create_server(factory, host, port, reuse_address=True)
+
+
+def _discard(data: bytes) -> None:
+    """The sink once a session stops reading (it is closing): what arrives is dropped."""
+
+
 class ClientSession:
-    def __init__(
-        self, daemon: Daemon, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
-    ) -> None:
+    def __init__(self, daemon: Daemon, reader: Inbox, writer: asyncio.StreamWriter) -> None:
         self.daemon = daemon
         self.reader = reader
         self.writer = writer
@@ -89,6 +144,7 @@ class ClientSession:
         self._closing = False
         self._close_reason = ""
         self._payloads: list[bytes] = []
+        self._lane_done: asyncio.Future[Awaitable[None] | None] | None = None
         self.clock_sync = ClockSync()
         self._probes: dict[int, float] = {}  # probe number -> daemon time it was sent
         self._probe_count = 0
@@ -229,50 +285,120 @@ class ClientSession:
         )
 
     async def _next_payload(self) -> bytes | None:
+        """The next frame the ordinary way (the handshake), or None at the end of the stream."""
         while not self._payloads:
-            data = await self.reader.read(READ_CHUNK)
-            if not data:
-                if self.decoder.buffered:
-                    raise ProtocolError(
-                        ErrorCode.bad_frame,
-                        f"connection closed inside a frame ({self.decoder.buffered} bytes pending)",
-                        fatal=True,
-                    )
+            if not await self._read_more():
                 return None
-            self._payloads.extend(self.decoder.feed(data))
-        self.last_rx = self.daemon.clock()
         return self._payloads.pop(0)
 
+    async def _read_more(self) -> bool:
+        """Read one buffered chunk into ``_payloads``; False at the end of the stream."""
+        data = await self.reader.read(READ_CHUNK)
+        self.reader.buffered_bytes -= len(data)
+        if not data:
+            if self.decoder.buffered:
+                raise self._cut_off()
+            return False
+        self._payloads.extend(self.decoder.feed(data))
+        self.last_rx = self.daemon.clock()
+        return True
+
     async def _read_loop(self) -> None:
-        while not self._closing:
-            try:
-                payload = await self._next_payload()
-            except ProtocolError as e:
-                await self._fail(e)
-                return
-            if payload is None:
-                self._close_reason = self._close_reason or "client closed"
-                return
-            if not payload:
-                continue  # keepalive
-            if self._rec is not None:
-                self._rec[0].record(self._rec[1], payload)
-            what = "decoding a request"
-            try:
-                msg = codec.decode_client(payload, self.encoding)
-                what = f"serving {getattr(msg, 'type', '?')!r}"
-                self._dispatch(msg)
-            except ProtocolError as e:
-                self.send(
-                    Error(
-                        code=e.code, message=e.message, reply_to=_request_id(payload, self.encoding)
-                    )
-                )
-                if e.fatal:
-                    await self.close(e.message)
+        """Serve what came with the hello, then every chunk from the direct lane (``Inbox``)."""
+        reader = self.reader
+        try:
+            while True:
+                while self._payloads and not self._closing:
+                    fatal = self._serve(self._payloads.pop(0))
+                    if fatal is not None:
+                        await self.close(fatal.message)
+                        return
+                if self._closing:
                     return
-            except Exception:
-                self._internal_error(_request_id(payload, self.encoding), what)
+                if not (reader.buffered_bytes or reader.at_eof() or reader.exception()):
+                    break
+                if not await self._read_more():
+                    self._close_reason = self._close_reason or "client closed"
+                    return
+        except ProtocolError as e:
+            await self._fail(e)
+            return
+        done: asyncio.Future[Awaitable[None] | None] = asyncio.get_running_loop().create_future()
+        self._lane_done = done
+        reader.on_end = self._on_end
+        reader.sink = self._on_bytes  # from here on, no await between a read and its dispatch
+        then = await done
+        if then is not None:
+            await then
+
+    def _on_bytes(self, data: bytes) -> None:
+        """One chunk from the transport (inside its ``data_received``): frame, decode, serve."""
+        self.last_rx = self.daemon.clock()
+        try:
+            payloads = self.decoder.feed(data)
+        except ProtocolError as e:
+            self._stop_reading(self._fail(e))
+            return
+        for payload in payloads:
+            try:
+                fatal = self._serve(payload)
+            except Exception:  # a bug here must not escape into the transport's callback
+                self._internal_error(None, "reading a frame")
+                fatal = None
+            if fatal is not None:
+                self._stop_reading(self.close(fatal.message))
+                return
+            if self._closing:
+                self._stop_reading(None)
+                return
+
+    def _on_end(self, exc: Exception | None) -> None:
+        """The connection ended. A reset ends the session quietly, as a failed read did."""
+        if exc is None and self.decoder.buffered and not self._closing:
+            self._stop_reading(self._fail(self._cut_off()))
+            return
+        if exc is None:
+            self._close_reason = self._close_reason or "client closed"
+        self._stop_reading(None)
+
+    def _cut_off(self) -> ProtocolError:
+        return ProtocolError(
+            ErrorCode.bad_frame,
+            f"connection closed inside a frame ({self.decoder.buffered} bytes pending)",
+            fatal=True,
+        )
+
+    def _stop_reading(self, then: Coroutine[Any, Any, None] | None) -> None:
+        """Leave the direct lane; the read loop ends after ``then`` (a close) has run."""
+        self.reader.sink = _discard
+        self.reader.on_end = None
+        done = self._lane_done
+        if done is not None and not done.done():
+            done.set_result(then)
+        elif then is not None:
+            then.close()  # the loop has already ended: never started, nothing to undo
+
+    def _serve(self, payload: bytes) -> ProtocolError | None:
+        """Decode and dispatch one frame; a typed error for bad input. Returns the error when
+        it is fatal (the connection must close), else None."""
+        if not payload:
+            return None  # keepalive
+        if self._rec is not None:
+            self._rec[0].record(self._rec[1], payload)
+        what = "decoding a request"
+        try:
+            msg = codec.decode_client(payload, self.encoding)
+            what = f"serving {getattr(msg, 'type', '?')!r}"
+            self._dispatch(msg)
+        except ProtocolError as e:
+            self.send(
+                Error(code=e.code, message=e.message, reply_to=_request_id(payload, self.encoding))
+            )
+            if e.fatal:
+                return e
+        except Exception:
+            self._internal_error(_request_id(payload, self.encoding), what)
+        return None
 
     def _internal_error(self, rid: int | None, what: str) -> None:
         """A bug on our side: log it with a correlation id the client also gets."""

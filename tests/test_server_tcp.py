@@ -156,6 +156,70 @@ async def test_bad_messages_get_typed_errors_and_the_session_survives(
     assert reply["type"] == "frame" and reply["transform"]["available"] is True
 
 
+def _frame(obj: dict) -> bytes:
+    payload = json.dumps(obj).encode()
+    return struct.pack(">I", len(payload)) + payload
+
+
+async def test_frames_sent_with_the_hello_are_all_served_in_order(
+    make_daemon: MakeDaemon, raw
+) -> None:
+    """A client that does not wait for the welcome: its requests, in the same write as the
+    hello, are served after the welcome, in order, and so is what follows."""
+    d = await make_daemon()
+    p: RawPeer = await raw(d.port)
+    hello = {"type": "hello", "version": "1.3", "encodings": ["json"], "client": "eager"}
+    await p.write(_frame(hello) + b"".join(_frame({"type": "ping", "id": i}) for i in range(5)))
+    assert (await p.recv())["type"] == "welcome"
+    await p.send({"type": "ping", "id": 5})
+    got = [await p.recv() for _ in range(6)]
+    assert [m["type"] for m in got] == ["pong"] * 6
+    assert [m["reply_to"] for m in got] == list(range(6))
+
+
+async def test_frames_cut_anywhere_are_served_whole(make_daemon: MakeDaemon, raw) -> None:
+    """After the handshake frames are cut into single bytes, and several frames share a chunk."""
+    d = await make_daemon()
+    p: RawPeer = await raw(d.port)
+    await p.hello()
+    data = b"".join(_frame({"type": "ping", "id": i}) for i in range(3))
+    for k in range(len(data)):
+        await p.write(data[k : k + 1])
+    await p.write(b"".join(_frame({"type": "ping", "id": i}) for i in range(3, 8)))
+    assert [(await p.recv())["reply_to"] for _ in range(8)] == list(range(8))
+
+
+async def test_a_frame_cut_by_the_end_of_the_stream_is_reported(
+    make_daemon: MakeDaemon, raw
+) -> None:
+    d = await make_daemon()
+    p: RawPeer = await raw(d.port)
+    await p.hello()
+    await p.write(_frame({"type": "ping", "id": 1}) + struct.pack(">I", 100) + b'{"type": "pi')
+    p.writer.write_eof()
+    assert (await p.recv())["reply_to"] == 1
+    err = await p.recv()
+    assert err["code"] == "bad_frame" and "inside a frame" in err["message"]
+    assert await p.closed()
+    async with StubClient(port=d.port, name="next") as c:  # the daemon keeps serving
+        assert (await c.ping())["type"] == "pong"
+
+
+async def test_bye_ends_the_session_and_later_frames_are_ignored(
+    make_daemon: MakeDaemon, raw
+) -> None:
+    d = await make_daemon()
+    p: RawPeer = await raw(d.port)
+    await p.hello()
+    await p.write(_frame({"type": "bye"}) + _frame({"type": "ping", "id": 2}))
+    assert await p.closed()
+    for _ in range(200):  # torn down and unregistered soon after the close
+        if not d.sessions:
+            break
+        await asyncio.sleep(0.01)
+    assert not d.sessions
+
+
 async def test_get_frame_unknown_is_reported_not_raised(make_daemon: MakeDaemon) -> None:
     d = await make_daemon()
     async with StubClient(port=d.port) as c:
