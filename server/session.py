@@ -66,8 +66,8 @@ class Inbox(asyncio.StreamReader):
     what is buffered and not yet read). Once the session sets ``sink``, each chunk the transport
     delivers goes straight to it, from the protocol's ``data_received``: a request is decoded and
     served in the loop callback that read it, instead of waking the session's task through the
-    buffer one loop iteration later (measured with bench/protocol_bench.py: about 45 us per
-    frame on a 2-core VM, and the frame no longer waits behind the other ready callbacks).
+    buffer one loop iteration later, behind the other ready callbacks (on a 2-core VM, from the
+    bytes' arrival to the start of decoding: median 60-75 us before, 45 us after).
     ``on_end(exc)`` is called when the connection ends: at the end of the stream (None) or on a
     transport error.
     """
