@@ -14,7 +14,8 @@ from __future__ import annotations
 import binascii
 import math
 import struct
-from collections.abc import Mapping
+import sys
+from collections.abc import Mapping, Sequence
 from enum import StrEnum
 from typing import Annotated, Any, Literal, cast, get_args
 
@@ -137,6 +138,7 @@ _PACKED_ALL = struct.Struct(f"<{len(HAND_JOINTS) * len(PACKED_FIELDS)}f")
 _UNIT_EXACT = 1e-6  # float32 quaternions this close to unit are forwarded as they came
 _RADIUS_MAX = struct.unpack("<f", struct.pack("<f", 0.2))[0]  # 0.2 m as float32 rounds it
 _EXACT_LO, _EXACT_HI = 1.0 - _UNIT_EXACT, 1.0 + _UNIT_EXACT
+_NATIVE_LE = sys.byteorder == "little"  # the packed form is little-endian
 
 JointRow = tuple[Vec3, tuple[float, float, float, float], float]
 """One joint as plain numbers: (position, quaternion [x, y, z, w], radius)."""
@@ -173,6 +175,12 @@ def unpack_hand(packed: str) -> dict[str, JointRow]:
     return out
 
 
+def _floats(raw: bytes) -> Sequence[float]:
+    """The 208 float32 of a packed hand: a view on a little-endian machine (no float objects are
+    made until read: at 60 Hz with cold caches that is a tenth of the check), else unpacked."""
+    return memoryview(raw).cast("f") if _NATIVE_LE else _PACKED_ALL.unpack(raw)
+
+
 def _check_packed(packed: str) -> str:
     """Validate a packed hand; return it, re-packed if a quaternion had to be normalised.
 
@@ -187,7 +195,7 @@ def _check_packed(packed: str) -> str:
         raise ValueError(
             f"packed hand must be {PACKED_BYTES} bytes (26 joints x 8 float32), got {len(raw)}"
         )
-    v = _PACKED_ALL.unpack(raw)
+    v = _floats(raw)
     total = sum(v)
     if total - total != 0.0:  # some NaN or infinity: only whole untracked rows may be NaN
         rows = [v[k : k + 8] for k in range(0, len(v), 8)]

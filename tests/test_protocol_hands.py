@@ -20,6 +20,7 @@ from pydantic import ValidationError
 
 from clients.unity_stub.client import StubClient
 from clients.unity_stub.scenarios import scenario
+from protocol import common
 from protocol.common import HAND_JOINTS, PACKED_BYTES, Hand, JointRow, pack_hand, unpack_hand
 from protocol.messages import CLIENT_ADAPTER
 from tests.conftest import MakeDaemon
@@ -149,6 +150,25 @@ def test_a_bad_packed_hand_is_refused_with_the_reason(packed: str, why: str) -> 
                 "right": {"packed": packed},
             }
         )
+
+
+@pytest.mark.parametrize("native_little_endian", [True, False])
+def test_the_check_reads_the_floats_the_same_on_either_byte_order(
+    monkeypatch: pytest.MonkeyPatch, native_little_endian: bool
+) -> None:
+    """On a little-endian machine the check reads a view of the bytes, elsewhere it unpacks them:
+    the same answers either way (exact, normalised, partly tracked, refused)."""
+    monkeypatch.setattr(common, "_NATIVE_LE", native_little_endian)
+    rows = random_rows(np.random.default_rng(11), 20)  # 6 untracked rows of NaN
+    exact = pack_hand(rows)
+    assert common._check_packed(exact) == exact
+    off = {k: (p, tuple(1.0005 * c for c in q), r) for k, (p, q, r) in rows.items()}
+    fixed = common._check_packed(pack_hand(off))  # type: ignore[arg-type]
+    assert fixed != pack_hand(off) and set(unpack_hand(fixed)) == set(rows)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="radius"):
+        common._check_packed(_bad(_with(7, 0.5)))
+    with pytest.raises(ValueError, match="all NaN"):
+        common._check_packed(_bad(_with(0, math.nan)))
 
 
 def test_unpack_reads_what_pack_wrote() -> None:
