@@ -45,6 +45,8 @@ from typing import Any
 
 from mcap.writer import CompressionType, Writer
 
+from server.threads import lower_this_thread
+
 log = logging.getLogger("ramsd.recording")
 
 OCTETS = "application/octet-stream"
@@ -161,6 +163,7 @@ class Recorder:
 
     # -- the writer thread ------------------------------------------------------------------
     def _run(self) -> None:
+        lower_this_thread()  # the loop first: a chunk's compression can take milliseconds
         last_flush = time.monotonic()
         while True:
             stopping = self._stop.wait(POLL_S)

@@ -49,6 +49,7 @@ from server.avatar import (
 )
 from server.frames import FrameError
 from server.services.base import Service, ServiceConfig, ServiceContext, ServiceStatus
+from server.threads import lower_this_thread
 from server.wire import matrix_of
 
 if TYPE_CHECKING:
@@ -204,7 +205,10 @@ class AvatarService(Service):
         if not callable(add):
             ctx.log.warning("avatar: the hmd service is off: no operator avatar")
             return
-        self._thread = ThreadPoolExecutor(1, thread_name_prefix="avatar")
+        # below the loop's priority: a sample's computation never delays the loop's next one
+        self._thread = ThreadPoolExecutor(
+            1, thread_name_prefix="avatar", initializer=lower_this_thread
+        )
         self._unsubscribe = add(self._on_sample)
         self._task = asyncio.create_task(self._watch_staleness(), name="avatar-staleness")
 
