@@ -307,19 +307,8 @@ class ClientSession:
         """Serve what came with the hello, then every chunk from the direct lane (``Inbox``)."""
         reader = self.reader
         try:
-            while True:
-                while self._payloads and not self._closing:
-                    fatal = self._serve(self._payloads.pop(0))
-                    if fatal is not None:
-                        await self.close(fatal.message)
-                        return
-                if self._closing:
-                    return
-                if not (reader.buffered_bytes or reader.at_eof() or reader.exception()):
-                    break
-                if not await self._read_more():
-                    self._close_reason = self._close_reason or "client closed"
-                    return
+            while reader.buffered_bytes:  # bytes that arrived before the welcome went out
+                await self._read_more()
         except ProtocolError as e:
             await self._fail(e)
             return
@@ -327,6 +316,11 @@ class ClientSession:
         self._lane_done = done
         reader.on_end = self._on_end
         reader.sink = self._on_bytes  # from here on, no await between a read and its dispatch
+        payloads, self._payloads = self._payloads, []
+        self._serve_all(payloads)
+        ended = reader.at_eof() or reader.exception() is not None  # before the lane opened
+        if ended and not done.done():
+            self._on_end(reader.exception())
         then = await done
         if then is not None:
             await then
@@ -339,7 +333,13 @@ class ClientSession:
         except ProtocolError as e:
             self._stop_reading(self._fail(e))
             return
+        self._serve_all(payloads)
+
+    def _serve_all(self, payloads: list[bytes]) -> None:
+        """Serve frames in order until one is fatal or the session closes (a ``bye``)."""
         for payload in payloads:
+            if self._closing:
+                break
             try:
                 fatal = self._serve(payload)
             except Exception:  # a bug here must not escape into the transport's callback
@@ -348,9 +348,8 @@ class ClientSession:
             if fatal is not None:
                 self._stop_reading(self.close(fatal.message))
                 return
-            if self._closing:
-                self._stop_reading(None)
-                return
+        if self._closing:
+            self._stop_reading(None)
 
     def _on_end(self, exc: Exception | None) -> None:
         """The connection ended. A reset ends the session quietly, as a failed read did."""
