@@ -1,7 +1,9 @@
 """The daemon's helper threads yield the CPU to its event loop.
 
-The loop serves the 60 Hz streams; the helper threads (the recorder's writer, the avatar's
-computation, the store's writer) do work that may wait a few milliseconds. Linux schedules each
+The loop serves the 60 Hz streams; the helper threads that call :func:`lower_this_thread` (the
+recorder's writer and the avatar's computation) do work that may wait a few milliseconds. The
+store's writer (short writes, acknowledged to clients) and the execution service's watch (a
+safety check) keep the loop's priority. Linux schedules each
 thread on its own, and a thread woken while another of the same priority holds the CPU may wait
 for that one's time slice to end (milliseconds): measured with bench/protocol_bench.py, a sample
 then reached its subscribers 2-4 ms late. Run at a higher ``nice`` (lower priority), a helper
